@@ -1,0 +1,12 @@
+# Root config. Groups are swapped on the command line (world=large); experiments are
+# added with +exp=NAME and change only what differs.
+defaults:
+  - _self_
+
+data_root: ${oc.env:PMT_DATA_ROOT,${hydra:runtime.cwd}/data}
+seed: 0
+device: auto  # auto: cuda when present, else cpu
+
+hydra:
+  job:
+    chdir: false

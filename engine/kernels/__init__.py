@@ -1,0 +1,1 @@
+"""Warp-lang kernels with torch autograd wrappers and pure-torch twins."""

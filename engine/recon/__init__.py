@@ -1,0 +1,1 @@
+"""Road surface reconstruction as a meshgrid of flat Gaussian surfels, and BEV rendering."""

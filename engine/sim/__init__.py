@@ -1,0 +1,1 @@
+"""Sensor simulation of the synthetic world: ray-cast cameras and LiDAR as warp kernels."""

@@ -1,0 +1,1 @@
+"""Maps, data and learning: records, the synthetic world, semantics, labels, model, training, evaluation."""

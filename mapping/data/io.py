@@ -1,0 +1,173 @@
+"""Atomic file writes, readers that name the file they choke on, and config hashing.
+
+Every artifact is written to a temporary file in the target folder and renamed into
+place, so a crash never leaves a half-written file under its final name. Folders of
+many files are built under a temporary name and renamed once complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+
+
+class DataError(ValueError):
+    """A file on disk is missing, unreadable or not what its format says."""
+
+
+def _tmp_path(path: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    atomic_write_bytes(path, json.dumps(obj, default=_json_default, indent=1).encode())
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataError(f"{path}: not valid JSON ({e})") from e
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
+    """PNG (or JPEG by suffix) written atomically; RGB (H, W, 3) uint8, or (H, W) uint8/uint16."""
+    path = Path(path)
+    img = image[..., ::-1] if image.ndim == 3 else image  # cv2 stores BGR
+    ok, buf = cv2.imencode(path.suffix, np.ascontiguousarray(img))
+    if not ok:
+        raise DataError(f"{path}: could not encode image of shape {image.shape} {image.dtype}")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def read_image(path: str | os.PathLike, *, rgb: bool | None = None) -> np.ndarray:
+    """Read an image written by write_image; colour images come back RGB."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: image file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError(f"{path}: not a readable image (corrupt or truncated?)")
+    if img.ndim == 3:
+        img = img[..., ::-1].copy()
+    if rgb is True and img.ndim != 3:
+        raise DataError(f"{path}: expected a colour image, got shape {img.shape}")
+    if rgb is False and img.ndim != 2:
+        raise DataError(f"{path}: expected a single-channel image, got shape {img.shape}")
+    return img
+
+
+DEPTH_SCALE = 256.0  # uint16 depth PNG: value / 256 = metres (KITTI convention), 0 = no return
+
+
+def write_depth(path: str | os.PathLike, depth: np.ndarray) -> None:
+    d = np.clip(np.nan_to_num(depth, nan=0.0) * DEPTH_SCALE, 0, 65535).round().astype(np.uint16)
+    write_image(path, d)
+
+
+def read_depth(path: str | os.PathLike) -> np.ndarray:
+    d = read_image(path, rgb=False)
+    if d.dtype != np.uint16:
+        raise DataError(f"{path}: depth must be a uint16 PNG, got {d.dtype}")
+    return d.astype(np.float32) / DEPTH_SCALE
+
+
+def write_array(path: str | os.PathLike, array: np.ndarray) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            np.save(f, array, allow_pickle=False)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_array(path: str | os.PathLike, *, ndim: int | None = None, last_dim: int | None = None) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: array file not found")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise DataError(f"{path}: not a readable .npy array ({e})") from e
+    if ndim is not None and arr.ndim != ndim:
+        raise DataError(f"{path}: expected a {ndim}-d array, got shape {arr.shape}")
+    if last_dim is not None and arr.shape[-1] != last_dim:
+        raise DataError(f"{path}: expected last dimension {last_dim}, got shape {arr.shape}")
+    return arr
+
+
+def config_hash(obj: Any, length: int = 12) -> str:
+    """Stable hash of a config (dataclass / dict / list of plain values)."""
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    text = json.dumps(obj, sort_keys=True, default=_json_default, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+@contextlib.contextmanager
+def atomic_directory(final: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling folder; rename it to `final` when the block succeeds.
+
+    A stale temporary folder from a crashed run is removed; an existing `final` is
+    replaced only after the new one is complete.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    try:
+        yield tmp
+        if final.exists():
+            old = final.with_name(f".{final.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
