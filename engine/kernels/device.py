@@ -15,7 +15,8 @@ import warp as wp
 @functools.cache
 def init_warp() -> None:
     """Initialise warp once, quietly unless WARP_VERBOSE is set."""
-    wp.config.quiet = not os.environ.get("WARP_VERBOSE")
+    if not os.environ.get("WARP_VERBOSE"):
+        wp.config.log_level = wp.LOG_WARNING
     wp.init()
 
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+SKY_LABEL = 61  # fine id the cameras give rays that hit nothing: Vistas v2 'nature--sky'
+
 
 @dataclass(frozen=True)
 class GroundSurface:
