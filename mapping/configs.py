@@ -13,12 +13,19 @@ import importlib
 from typing import Any, TypeVar
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 T = TypeVar("T")
 
-# group name -> "module:ClassName" of its schema
-GROUP_SCHEMAS: dict[str, str] = {}
+# group name -> "module:ClassName" of its schema. Listed here (not only registered on
+# import) so that composing the root config works before any stage module is imported.
+GROUP_SCHEMAS: dict[str, str] = {
+    "world": "mapping.data.synthetic.config:WorldConfig",
+    "segmenter": "mapping.semantics.segmenters:SegmenterConfig",
+    "post": "mapping.labels.post:PostConfig",
+    "model": "mapping.model.config:ModelConfig",
+    "assign": "mapping.train.assign:AssignConfig",
+}
 
 
 def register_group(group: str, target: str) -> None:
@@ -30,16 +37,34 @@ def _schema(target: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
+def _writable(node: Any) -> Any:
+    """Clear the read-only flag OmegaConf puts on nodes of frozen dataclasses, recursively,
+    so YAML options and overrides can merge into a frozen schema (to_object still builds
+    the frozen dataclasses)."""
+    node._set_flag("readonly", None)
+    children = node.keys() if isinstance(node, DictConfig) else range(len(node))
+    for key in children:
+        child = node._get_node(key)
+        if isinstance(child, (DictConfig, ListConfig)):
+            _writable(child)
+    return node
+
+
+def structured(cls: type) -> DictConfig:
+    """OmegaConf.structured(cls), writable even when cls is a frozen dataclass."""
+    return _writable(OmegaConf.structured(cls))
+
+
 def register_configs() -> None:
     """Store every group's schema as '<group>/<group>_schema'."""
     cs = ConfigStore.instance()
     for group, target in GROUP_SCHEMAS.items():
-        cs.store(group=group, name=f"{group}_schema", node=_schema(target))
+        cs.store(group=group, name=f"{group}_schema", node=structured(_schema(target)))
 
 
 def to_dataclass(node: DictConfig | dict[str, Any], cls: type[T]) -> T:
     """A composed config node as a frozen schema instance (validated by OmegaConf against cls)."""
-    merged = OmegaConf.merge(OmegaConf.structured(cls), node)
+    merged = OmegaConf.merge(structured(cls), node)
     obj = OmegaConf.to_object(merged)
     assert dataclasses.is_dataclass(obj), obj
     return obj  # type: ignore[return-value]

@@ -1,0 +1,6 @@
+# The oracle: the renderer's true labels.
+defaults:
+  - segmenter_schema
+  - _self_
+kind: synthetic
+strength: 0.0

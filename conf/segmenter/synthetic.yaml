@@ -1,0 +1,5 @@
+defaults:
+  - segmenter_schema
+  - _self_
+kind: synthetic
+strength: 0.5
