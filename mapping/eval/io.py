@@ -1,0 +1,153 @@
+"""Files the evaluator reads and writes.
+
+Predictions and ground truth are JSON objects keyed by sample token:
+
+    {"<token>": [{"cls": 0, "points": [[x, y], ...], "score": 0.93}, ...], ...}
+
+- cls: int map class (0 divider, 1 ped_crossing, 2 boundary).
+- points: at least 2 [x, y] pairs, ego frame of the sample's keyframe, metres
+  (x forward, y left); ped crossings as closed rings (first == last).
+- score: float confidence, required in prediction files; ignored in GT files.
+Other keys are ignored. A sample with no elements is an empty list.
+
+Observed-area masks are one .npz file holding one (H, W) bool array per token (the
+array's name is the token), over the BEV range in mapping.conventions' raster
+orientation; the resolution follows from the shape (e.g. 1200 x 600 -> 5 cm).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mapping.conventions import MAP_CLASS_NAMES
+from mapping.data.records import MapElement, VectorMap
+from mapping.eval.chamfer_ap import ScoredElement
+from mapping.geometry import BevMask, grid_for_mask
+
+
+class EvalInputError(ValueError):
+    """A malformed evaluator input; the message names the file, token, index and field."""
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise EvalInputError(f"{path}: file not found") from None
+    except json.JSONDecodeError as e:
+        raise EvalInputError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise EvalInputError(f"{path}: top level must be an object {{token: [elements]}}, got {type(data).__name__}")
+    return data
+
+
+def _parse_element(path: Path, token: str, i: int, item, need_score: bool) -> tuple[int, np.ndarray, float]:
+    where = f"{path}: sample {token!r} element {i}"
+    if not isinstance(item, dict):
+        raise EvalInputError(f"{where}: must be an object with cls/points{'/score' if need_score else ''}")
+    for key in ("cls", "points") + (("score",) if need_score else ()):
+        if key not in item:
+            raise EvalInputError(f"{where}: missing field {key!r}")
+    cls = item["cls"]
+    if isinstance(cls, bool) or not isinstance(cls, int) or not 0 <= cls < len(MAP_CLASS_NAMES):
+        raise EvalInputError(f"{where}: field 'cls' must be an int in [0, {len(MAP_CLASS_NAMES)}), got {cls!r}")
+    try:
+        pts = np.asarray(item["points"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise EvalInputError(f"{where}: field 'points' must be a list of [x, y] numbers") from None
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+        raise EvalInputError(f"{where}: field 'points' must hold >= 2 [x, y] pairs, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise EvalInputError(f"{where}: field 'points' contains non-finite values")
+    score = 1.0
+    if need_score:
+        score = item["score"]
+        if isinstance(score, bool) or not isinstance(score, (int, float)) or not np.isfinite(score):
+            raise EvalInputError(f"{where}: field 'score' must be a finite number, got {score!r}")
+    return cls, pts, float(score)
+
+
+def _parse(path: Path, need_score: bool):
+    data = _read_json(path)
+    for token, items in data.items():
+        if not isinstance(items, list):
+            raise EvalInputError(f"{path}: sample {token!r} must map to a list of elements, got {type(items).__name__}")
+        yield token, [_parse_element(path, token, i, item, need_score) for i, item in enumerate(items)]
+
+
+def load_predictions(path: str | os.PathLike) -> dict[str, tuple[ScoredElement, ...]]:
+    path = Path(path)
+    return {t: tuple(ScoredElement(c, p, s) for c, p, s in els) for t, els in _parse(path, True)}
+
+
+def load_ground_truth(path: str | os.PathLike) -> dict[str, VectorMap]:
+    path = Path(path)
+    return {t: VectorMap(tuple(MapElement(c, p) for c, p, _ in els)) for t, els in _parse(path, False)}
+
+
+def load_masks(path: str | os.PathLike) -> dict[str, BevMask]:
+    path = Path(path)
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise EvalInputError(f"{path}: file not found") from None
+    except (ValueError, OSError) as e:
+        raise EvalInputError(f"{path}: not a readable .npz archive ({e})") from None
+    out = {}
+    with archive:
+        for token in archive.files:
+            arr = archive[token]
+            if arr.ndim != 2 or arr.dtype != bool:
+                raise EvalInputError(f"{path}: mask {token!r} must be a 2-D bool array, got {arr.dtype} {arr.shape}")
+            try:
+                out[token] = BevMask(arr, grid_for_mask(arr.shape))
+            except ValueError as e:
+                raise EvalInputError(f"{path}: mask {token!r}: {e}") from None
+    return out
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def save_predictions(path: str | os.PathLike, predictions: Mapping[str, Sequence[ScoredElement]]) -> None:
+    data = {
+        t: [{"cls": int(e.cls), "points": e.points.tolist(), "score": float(e.score)} for e in els]
+        for t, els in predictions.items()
+    }
+    _write_atomic(Path(path), json.dumps(data))
+
+
+def save_ground_truth(path: str | os.PathLike, ground_truth: Mapping[str, VectorMap]) -> None:
+    data = {
+        t: [{"cls": int(e.cls), "points": e.points.tolist()} for e in vm.elements] for t, vm in ground_truth.items()
+    }
+    _write_atomic(Path(path), json.dumps(data))
+
+
+def save_masks(path: str | os.PathLike, masks: Mapping[str, BevMask | np.ndarray]) -> None:
+    arrays = {t: np.asarray(m.mask if isinstance(m, BevMask) else m, dtype=bool) for t, m in masks.items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+    os.close(fd)
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def write_results(json_path: str | os.PathLike, results: Mapping[str, dict], md_path=None, markdown: str = "") -> None:
+    """The evaluator's outputs: {mode: result dict} as JSON, and the markdown table."""
+    _write_atomic(Path(json_path), json.dumps(results, indent=2) + "\n")
+    if md_path is not None:
+        _write_atomic(Path(md_path), markdown)
