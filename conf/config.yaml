@@ -1,6 +1,7 @@
 # Root config. Groups are swapped on the command line (world=large); experiments are
 # added with +exp=NAME and change only what differs.
 defaults:
+  - world: default
   - _self_
 
 data_root: ${oc.env:PMT_DATA_ROOT,${hydra:runtime.cwd}/data}

@@ -1,0 +1,27 @@
+# For GPU experiments: 8 locations (6 train, 2 val) of 240 x 240 m with 3 x 2
+# intersections, 6 trips each of 20 s at 12 Hz (2 Hz keyframes + 5 sweeps), full
+# 800x225 cameras (800x450 with the sky half cropped) and a full 32-beam LiDAR.
+defaults: [world_schema, _self_]
+
+name: large
+seed: 0
+locations:
+  count: 8
+  val_count: 2
+  size: [240.0, 240.0]
+roads:
+  grid: [3, 2]
+  lanes_per_direction: [1, 3]
+traffic:
+  moving_vehicles: 12
+trips:
+  per_location: 6
+  duration: 20.0
+  sweeps_per_keyframe: 5
+  times_of_day: [day, night, dusk, day, day, night]
+rig:
+  image_width: 800
+  image_height: 225
+  lidar:
+    beams: 32
+    azimuth_steps: 1024
