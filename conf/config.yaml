@@ -2,9 +2,12 @@
 # added with +exp=NAME and change only what differs.
 defaults:
   - world: default
+  - segmenter: synthetic
+  - model: tiny
+  - assign: default
   - _self_
 
-data_root: ${oc.env:PMT_DATA_ROOT,${hydra:runtime.cwd}/data}
+data_root: ${oc.env:PMT_DATA_ROOT,data}  # relative to the working directory
 seed: 0
 device: auto  # auto: cuda when present, else cpu
 

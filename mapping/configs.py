@@ -63,7 +63,13 @@ def register_configs() -> None:
 
 
 def to_dataclass(node: DictConfig | dict[str, Any], cls: type[T]) -> T:
-    """A composed config node as a frozen schema instance (validated by OmegaConf against cls)."""
+    """A composed config node as a frozen schema instance (validated by OmegaConf against cls).
+
+    Interpolations are resolved against the node's own root first (e.g. ${data_root}),
+    which a merge into a fresh schema node would no longer see.
+    """
+    if isinstance(node, DictConfig):
+        node = OmegaConf.to_container(node, resolve=True)
     merged = OmegaConf.merge(structured(cls), node)
     obj = OmegaConf.to_object(merged)
     assert dataclasses.is_dataclass(obj), obj

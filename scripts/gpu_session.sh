@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# CUDA correctness and kernel benchmarks on a GPU machine, in two phases that match the
+# two bundles of ../shared/gpu (warp first, then OR-Tools/shapely/Hydra), e.g.
+#   bash scripts/gpu_session.sh kernels   (with .gpu/ = warp bundle + setup.sh)
+#   bash scripts/gpu_session.sh extras    (with .gpu_extras/ = extras bundle + setup.sh)
+# Logs and JSON go to $OUT (default ./gpu_out); a short table is printed last.
+set -uo pipefail
+phase=${1:?usage: gpu_session.sh kernels|extras}
+OUT=${OUT:-gpu_out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+have_pytest=$(python -c "import pytest" 2>/dev/null && echo 1 || echo 0)
+run() { local name=$1; shift; echo "=== $name: $*"; "$@" > "$OUT/$name.log" 2>&1; local rc=$?; tail -n 25 "$OUT/$name.log"; echo "=== $name rc=$rc"; }
+case $phase in
+  kernels)
+    source .gpu/setup.sh
+    if [ "$have_pytest" = 1 ]; then
+      run tests_kernels python -m pytest -q -p no:cacheprovider tests/test_surfel_raster.py tests/test_soft_raster.py tests/test_sim.py
+    else echo "pytest not installed here: CUDA correctness comes from the benchmarks' own checks"; fi
+    run bench_surfel python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
+    run bench_sim python scripts/bench_sim.py --device cuda --out "$OUT/bench_sim.json"
+    run bench_soft_raster python scripts/bench_soft_raster.py --device cuda
+    ;;
+  extras)
+    source .gpu_extras/setup.sh
+    if [ "$have_pytest" = 1 ]; then
+      run tests_extras python -m pytest -q -p no:cacheprovider tests/test_geometry.py tests/test_assign.py tests/test_losses_raster.py
+    fi
+    run bench_model python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown --out "$OUT/bench_model.json"
+    run bench_geometry python scripts/bench_geometry.py --device cuda
+    ;;
+esac

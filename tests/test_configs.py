@@ -1,0 +1,55 @@
+"""Every option of every config group composes against its typed schema; misspelt keys fail."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf.errors import ConfigKeyError
+
+from mapping.configs import GROUP_SCHEMAS, _schema, register_configs, to_dataclass
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+register_configs()
+
+OPTIONS = sorted(
+    (group, p.stem) for group in GROUP_SCHEMAS if (CONF / group).is_dir() for p in (CONF / group).glob("*.yaml")
+)
+
+
+def test_every_group_has_options():
+    groups = {g for g, _ in OPTIONS}
+    assert groups == {g for g in GROUP_SCHEMAS if (CONF / g).is_dir()}
+    assert {"world", "model", "post", "assign", "segmenter"} <= groups
+
+
+def _compose(*overrides: str):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+DEFAULT_GROUPS = set(_compose().keys())
+
+
+def _select(group: str, option: str) -> str:
+    return f"{group}={option}" if group in DEFAULT_GROUPS else f"+{group}={option}"
+
+
+@pytest.mark.parametrize("group,option", OPTIONS)
+def test_option_composes_to_schema(group, option):
+    cfg = _compose(_select(group, option))
+    obj = to_dataclass(cfg[group], _schema(GROUP_SCHEMAS[group]))
+    assert type(obj).__name__ == GROUP_SCHEMAS[group].split(":")[1]
+
+
+@pytest.mark.parametrize("group", sorted({g for g, _ in OPTIONS}))
+def test_misspelt_key_fails_at_compose(group):
+    option = next(o for g, o in OPTIONS if g == group)
+    with pytest.raises((ConfigCompositionException, ConfigKeyError)):
+        _compose(_select(group, option), f"{group}.no_such_key_xyz=1")
+
+
+def test_experiments_compose():
+    for exp in sorted(p.stem for p in (CONF / "exp").glob("*.yaml")):
+        cfg = _compose(f"+exp={exp}")
+        assert cfg is not None
