@@ -22,6 +22,8 @@ T = TypeVar("T")
 GROUP_SCHEMAS: dict[str, str] = {
     "world": "mapping.data.synthetic.config:WorldConfig",
     "segmenter": "mapping.semantics.segmenters:SegmenterConfig",
+    "nuscenes": "mapping.data.nuscenes:NuScenesConfig",
+    "maptr": "mapping.labels.export_maptr:MaptrExportConfig",
     "post": "mapping.labels.post:PostConfig",
     "model": "mapping.model.config:ModelConfig",
     "assign": "mapping.train.assign:AssignConfig",

@@ -54,14 +54,27 @@ class Frame:
     images: dict[str, str]  # camera name -> RGB image path
     labels: dict[str, str] = field(default_factory=dict)  # camera name -> fine label image path
     depths: dict[str, str] = field(default_factory=dict)  # camera name -> depth path
-    lidar: str | None = None  # (P, 4) x, y, z, intensity in the ego frame
+    lidar: str | None = None  # points: x, y, z, intensity, ... in the ego frame (or lidar_to_ego's sensor frame)
     is_keyframe: bool = False
     ego_to_world_true: np.ndarray | None = None  # (4, 4)
+    # sensor name -> (4, 4) ego_to_world at that sensor's capture time, for data whose
+    # sensors fire at different times (nuScenes: each image has its own ego pose); a
+    # sensor not listed was captured at ego_to_world
+    sensor_poses: dict[str, np.ndarray] = field(default_factory=dict)
+    lidar_to_ego: np.ndarray | None = None  # (4, 4) when the lidar file holds sensor-frame points (nuScenes)
 
     def __post_init__(self) -> None:
         _check_matrix(f"Frame[{self.token}].ego_to_world", self.ego_to_world, (4, 4))
         if self.ego_to_world_true is not None:
             _check_matrix(f"Frame[{self.token}].ego_to_world_true", self.ego_to_world_true, (4, 4))
+        for name, pose in self.sensor_poses.items():
+            _check_matrix(f"Frame[{self.token}].sensor_poses[{name}]", pose, (4, 4))
+        if self.lidar_to_ego is not None:
+            _check_matrix(f"Frame[{self.token}].lidar_to_ego", self.lidar_to_ego, (4, 4))
+
+    def pose_of(self, sensor: str) -> np.ndarray:
+        """(4, 4) ego_to_world when `sensor` captured its data."""
+        return self.sensor_poses.get(sensor, self.ego_to_world)
 
 
 @dataclass(frozen=True)

@@ -94,6 +94,10 @@ def frame_to_json(frame: Frame) -> dict:
     }
     if frame.ego_to_world_true is not None:
         d["ego_to_world_true"] = frame.ego_to_world_true
+    if frame.sensor_poses:
+        d["sensor_poses"] = frame.sensor_poses
+    if frame.lidar_to_ego is not None:
+        d["lidar_to_ego"] = frame.lidar_to_ego
     return d
 
 
@@ -106,6 +110,10 @@ def frame_from_json(d: dict, where: str, prefix: str) -> Frame:
     w = f"{where}[{token}]"
     true = d.get("ego_to_world_true")
     lidar = d.get("lidar")
+    lidar_to_ego = d.get("lidar_to_ego")
+    sensor_poses = d.get("sensor_poses", {})
+    if not isinstance(sensor_poses, dict):
+        raise DataError(f"{w}.sensor_poses: expected an object of sensor name -> 4x4 pose")
     return Frame(
         token=token,
         timestamp=float(_field(d, "timestamp", w)),
@@ -116,6 +124,8 @@ def frame_from_json(d: dict, where: str, prefix: str) -> Frame:
         lidar=f"{prefix}/{lidar}" if lidar else None,
         is_keyframe=bool(d.get("is_keyframe", False)),
         ego_to_world_true=None if true is None else _matrix(true, (4, 4), f"{w}.ego_to_world_true"),
+        sensor_poses={str(k): _matrix(v, (4, 4), f"{w}.sensor_poses[{k}]") for k, v in sensor_poses.items()},
+        lidar_to_ego=None if lidar_to_ego is None else _matrix(lidar_to_ego, (4, 4), f"{w}.lidar_to_ego"),
     )
 
 

@@ -1,5 +1,11 @@
 """Segmenters: camera image -> fine (Vistas-v2-like) label image.
 
+Kinds (SegmenterConfig.kind, make_segmenter):
+- synthetic: the stand-in below, for the synthetic world;
+- mask2former: a Mapillary Vistas v2 Mask2Former through `transformers`
+  (mapping.semantics.mask2former; the `m2f` extra);
+- label_dir: precomputed label PNGs (mapping.semantics.label_dir).
+
 Real segmenters (Mask2Former on Vistas v2) see only the RGB image. The synthetic
 world's stand-in also sees the renderer's true labels and depth and corrupts them
 the way real networks err, so that every later stage meets realistic label noise:
@@ -36,6 +42,7 @@ class SegmentRequest:
     true_label: np.ndarray | None = None  # (H, W) uint8 fine ids, synthetic data only
     depth: np.ndarray | None = None  # (H, W) float32 metres, 0 = sky
     night: bool = False
+    image_path: str | None = None  # the image's path relative to its dataset root (label_dir, caches)
 
 
 class Segmenter(Protocol):
@@ -46,11 +53,21 @@ class Segmenter(Protocol):
     def segment(self, request: SegmentRequest) -> np.ndarray: ...
 
 
+def segment_all(segmenter: Segmenter, requests: list[SegmentRequest]) -> list[np.ndarray]:
+    """Every request's labels, batched where the segmenter can (segment_batch), else one by one."""
+    batch = getattr(segmenter, "segment_batch", None)
+    return list(batch(requests)) if batch is not None else [segmenter.segment(r) for r in requests]
+
+
+KINDS = ("synthetic", "mask2former", "label_dir")
+
+
 @dataclass(frozen=True)
 class SegmenterConfig:
     """Hydra group `segmenter`."""
 
-    kind: str = "synthetic"  # synthetic: corrupt the renderer's labels
+    kind: str = "synthetic"  # one of KINDS
+    # synthetic: corrupt the renderer's labels
     strength: float = 0.5  # 0 = exact labels
     seed: int = 0
     marking_fade_start_m: float = 12.0  # thin paint starts to be missed beyond this depth
@@ -60,10 +77,26 @@ class SegmenterConfig:
     edge_confusion: float = 0.3  # chance per edge pixel at strength 1 to take a neighbour's label
     false_blobs: float = 3.0  # expected false blobs per image at strength 1
     object_dilation_px: float = 4.0  # extra object dilation at strength 1, per 400 px width
+    # mask2former
+    model: str = ""  # Hugging Face model id or local folder of a Vistas v2 Mask2Former
+    revision: str = ""  # model revision (hub ids only); '' = the default branch
+    device: str = "auto"  # auto: cuda when present, else cpu
+    half: bool = False  # float16 inference (CUDA only)
+    batch_size: int = 4
+    cache_dir: str = ""  # on-disk label PNG cache keyed by model + image path; '' = none
+    progress: bool = True
+    # label_dir
+    label_dir: str = ""  # root of precomputed fine-label PNGs, mirroring the image paths
 
     def __post_init__(self) -> None:
-        if self.kind != "synthetic":
-            raise ValueError(f"segmenter.kind: unknown segmenter {self.kind!r}; available: 'synthetic'")
+        if self.kind not in KINDS:
+            raise ValueError(f"segmenter.kind: unknown segmenter {self.kind!r}; available: {', '.join(map(repr, KINDS))}")
+        if self.kind == "mask2former" and not self.model:
+            raise ValueError("segmenter.model: a Mask2Former model id or local path is required for kind 'mask2former'")
+        if self.kind == "label_dir" and not self.label_dir:
+            raise ValueError("segmenter.label_dir: a folder of label PNGs is required for kind 'label_dir'")
+        if self.batch_size < 1:
+            raise ValueError(f"segmenter.batch_size: must be >= 1, got {self.batch_size}")
         if not 0.0 <= self.strength <= 1.0:
             raise ValueError(f"segmenter.strength: must be in [0, 1], got {self.strength}")
         for name in ("marking_fade_range_m", "night_factor"):
@@ -185,4 +218,12 @@ class SyntheticSegmenter:
 
 
 def make_segmenter(cfg: SegmenterConfig) -> Segmenter:
+    if cfg.kind == "mask2former":
+        from mapping.semantics.mask2former import Mask2FormerSegmenter
+
+        return Mask2FormerSegmenter(cfg)
+    if cfg.kind == "label_dir":
+        from mapping.semantics.label_dir import LabelDirSegmenter
+
+        return LabelDirSegmenter(cfg)
     return SyntheticSegmenter(cfg)
