@@ -35,9 +35,21 @@ def _select(group: str, option: str) -> str:
     return f"{group}={option}" if group in DEFAULT_GROUPS else f"+{group}={option}"
 
 
+# options that need a user's value (a path, a model id) get one; without it they must fail naming the field
+REQUIRED = {
+    ("segmenter", "label_dir"): ("segmenter.label_dir", "/labels"),
+    ("segmenter", "mask2former"): ("segmenter.model", "org/mask2former-vistas-v2"),
+    ("maptr", "default"): ("+nuscenes", "default"),
+}
+
+
 @pytest.mark.parametrize("group,option", OPTIONS)
 def test_option_composes_to_schema(group, option):
-    cfg = _compose(_select(group, option))
+    extra = REQUIRED.get((group, option))
+    if extra is not None and not extra[0].startswith("+"):
+        with pytest.raises(ValueError, match=extra[0]):
+            to_dataclass(_compose(_select(group, option))[group], _schema(GROUP_SCHEMAS[group]))
+    cfg = _compose(_select(group, option), *([f"{extra[0]}={extra[1]}"] if extra else []))
     obj = to_dataclass(cfg[group], _schema(GROUP_SCHEMAS[group]))
     assert type(obj).__name__ == GROUP_SCHEMAS[group].split(":")[1]
 
