@@ -35,7 +35,10 @@ from mapping.conventions import PSEUDO_LABEL_PAD_PX, pseudo_label_grid
 from mapping.labels.post import PostConfig, StepTimes, postprocess
 from tests._bev_fixtures import make_scene
 
-REFERENCE = dict(symbol_width_ratio=0.0, crosswalk_close_px=0, boundary_includes_markings=False, join_gap_px=0.0)
+REFERENCE = dict(
+    symbol_width_ratio=0.0, crosswalk_close_px=0, boundary_includes_markings=False, join_gap_px=0.0,
+    mask_touch_spares_lanes=False, lane_min_skeleton_px=50.0, crosswalk_clip_min_area_px=0.0,
+)  # fmt: skip
 
 
 def time_config(class_map: np.ndarray, observed: np.ndarray | None, cfg: PostConfig, warmup: int, repeats: int) -> dict:

@@ -21,12 +21,15 @@ import pytest
 import shapely
 
 from mapping.configs import register_configs, to_dataclass
-from mapping.conventions import BEV, MapClass, BevGrid
+from mapping.conventions import BEV, PSEUDO_LABEL_PAD_PX, BevGrid, MapClass, RoadClass, pseudo_label_grid
 from mapping.labels.post import PostConfig, PseudoLabel, StepTimes, postprocess
-from tests._bev_fixtures import CROSS_X, make_scene, chamfer, directed
+from tests._bev_fixtures import CROSS_X, _Painter, chamfer, directed, make_scene
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-REFERENCE = dict(symbol_width_ratio=0.0, crosswalk_close_px=0, boundary_includes_markings=False, join_gap_px=0.0)
+REFERENCE = dict(
+    symbol_width_ratio=0.0, crosswalk_close_px=0, boundary_includes_markings=False, join_gap_px=0.0,
+    mask_touch_spares_lanes=False, lane_min_skeleton_px=50.0, crosswalk_clip_min_area_px=0.0,
+)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -206,7 +209,7 @@ def test_in_pixels_scaling():
     unscaled = {f.name for f in dataclasses.fields(PostConfig) if "scale" not in f.metadata}
     assert unscaled == {
         "symbol_width_ratio", "join_angle_deg", "boundary_includes_markings", "max_points", "near_fraction",
-        "reference_px_per_m",
+        "reference_px_per_m", "mask_touch_spares_lanes",
     }  # fmt: skip
 
 
@@ -225,3 +228,83 @@ def test_hydra_group_composes_to_schema():
         assert tuned.lane_dilate_px == 25
         with pytest.raises((ConfigCompositionException, ValidationError)):
             compose(overrides=["+post=default", "post.lane_dilate=25"])
+
+
+# ----------------------------------------------------------------------------- the synthetic world's paint
+# Dashes of the world (conf/world/default.yaml): 2-3 m long, gaps 3-6 m, paint 0.1-0.2 m.
+# The scenes below use the hardest end (2 m dashes, 6 m gaps, 0.1 m paint) on a road
+# surface filling the padded raster.
+
+
+def _curve(kind: str, s: np.ndarray) -> np.ndarray:
+    """Ego xy at arc length s: a straight line at 35 deg to x, or an arc of radius 40 m
+    (the world's minimum curve radius is 35 m) through the origin, heading along x."""
+    if kind == "diagonal":
+        a = np.radians(35.0)
+        return np.stack([s * np.cos(a), s * np.sin(a)], 1)
+    return np.stack([40.0 * np.sin(s / 40.0), 40.0 * np.cos(s / 40.0) - 40.0], 1)
+
+
+def _dashed_scene(kind: str, phase: float, dash: float = 2.0, gap: float = 6.0, width: float = 0.1):
+    """Padded class map of one dashed line and its truth (first to last dash touching
+    the raster, clipped to the BEV range)."""
+    padded = pseudo_label_grid().padded(PSEUDO_LABEL_PAD_PX)
+    image = np.full(padded.shape, int(RoadClass.ROAD), np.uint8)
+    paint = _Painter(padded, image)
+    raster = shapely.box(padded.x_range[0], padded.y_range[0], padded.x_range[1], padded.y_range[1])
+    seen = []
+    for s0 in np.arange(-60.0 + phase, 60.0, dash + gap):
+        pts = _curve(kind, np.linspace(s0, s0 + dash, 20))
+        paint.line(pts, width, RoadClass.LANE_MARKING)
+        if shapely.LineString(pts).intersects(raster):
+            seen.append(s0)
+    line = shapely.LineString(_curve(kind, np.linspace(seen[0], seen[-1] + dash, 400)))
+    return image, np.asarray(line.intersection(shapely.box(-30, -15, 30, 15)).coords)
+
+
+@pytest.mark.parametrize("kind", ["diagonal", "curve"])
+@pytest.mark.parametrize("phase", [0.0, 2.9, 6.1])
+def test_short_dashes_join_into_one_divider(kind, phase):
+    image, truth = _dashed_scene(kind, phase)
+    (divider,) = _of(postprocess(image), MapClass.DIVIDER)
+    # 0.15 m: pixel terms as above (<= 0.06 m) plus the chords across the 6 m gaps of the
+    # 40 m arc (sagitta 6^2 / (8 * 40) = 0.11 m at a bridge's middle, less on average)
+    assert chamfer(truth, divider) <= 0.15
+    assert shapely.LineString(divider).length > 0.98 * shapely.LineString(truth).length
+    # the reference drops every dash: its 50 px skeleton minimum is 2.5 m
+    assert _of(postprocess(image, cfg=PostConfig(**REFERENCE)), MapClass.DIVIDER) == []
+
+
+def test_lone_dash_kept_short_fragment_dropped():
+    padded = pseudo_label_grid().padded(PSEUDO_LABEL_PAD_PX)
+    image = np.full(padded.shape, int(RoadClass.ROAD), np.uint8)
+    _Painter(padded, image).line(np.array([[10.0, 2.0], [12.0, 2.0]]), 0.1, RoadClass.LANE_MARKING)  # 2 m dash
+    _Painter(padded, image).line(np.array([[-10.0, -5.0], [-9.0, -5.0]]), 0.1, RoadClass.LANE_MARKING)  # 1 m
+    (dash,) = _of(postprocess(image), MapClass.DIVIDER)
+    assert chamfer(np.array([[10.0, 2.0], [12.0, 2.0]]), dash) <= 0.06
+
+
+def test_dash_cut_by_unobserved_land_is_kept():
+    # a dashed line along x running into unobserved land at x = -20 m, its last dash cut there
+    padded = pseudo_label_grid().padded(PSEUDO_LABEL_PAD_PX)
+    image = np.full(padded.shape, int(RoadClass.ROAD), np.uint8)
+    paint = _Painter(padded, image)
+    for x0 in np.arange(-21.0, 34.0, 6.0):  # 2.5 m dashes, 3.5 m gaps; the first covers [-21, -18.5]
+        paint.line(np.array([[x0, 0.0], [x0 + 2.5, 0.0]]), 0.15, RoadClass.LANE_MARKING)
+    paint.polygon(np.array([[-40.0, -25.0], [-20.0, -25.0], [-20.0, 25.0], [-40.0, 25.0]]), RoadClass.MASK)
+    (divider,) = _of(postprocess(image), MapClass.DIVIDER)
+    assert divider[:, 0].min() < -19.5  # reaches the cut dash (1.5 m of it observed)
+    (shorter,) = _of(postprocess(image, cfg=PostConfig(mask_touch_spares_lanes=False)), MapClass.DIVIDER)
+    assert -15.5 < shorter[:, 0].min() < -14.5  # the reference rule removes it: the line starts a dash later
+
+
+def test_crosswalk_cut_by_the_range_edge_keeps_its_sliver():
+    # a 3 m deep crosswalk reaching 0.4 m into the range at x = 30 m (the GT keeps that sliver)
+    padded = pseudo_label_grid().padded(PSEUDO_LABEL_PAD_PX)
+    image = np.full(padded.shape, int(RoadClass.ROAD), np.uint8)
+    cw = np.array([[29.6, -5.0], [32.6, -5.0], [32.6, 5.0], [29.6, 5.0]])
+    _Painter(padded, image).polygon(cw, RoadClass.CROSSWALK)
+    (sliver,) = _of(postprocess(image), MapClass.PED_CROSSING)
+    want = shapely.box(29.6, -5.0, 30.0, 5.0)
+    got = shapely.Polygon(sliver)
+    assert got.intersection(want).area / got.union(want).area > 0.8

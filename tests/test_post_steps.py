@@ -384,3 +384,22 @@ def test_clip_lines_and_polygons():
     (clipped,) = vec.clip_polygons([square], box, min_area=1)
     assert np.isclose(shapely.Polygon(clipped).area, 40 * 50) and np.array_equal(clipped[0], clipped[-1])
     assert vec.clip_polygons([square + 200], box, 1) == []
+
+
+def test_skeleton_paths_min_path_for_lone_pieces():
+    # a lone 30 px line and a 200 px line with a 30 px branch
+    skel = _skel((120, 300), [(10, 20), (39, 20)], [(50, 60), (249, 60)], [(150, 61), (150, 90)])
+    assert sorted(len(p) for p in vec.skeleton_paths(skel, 40)) == [200]
+    kept = sorted(len(p) for p in vec.skeleton_paths(skel, 40, min_path_px=20))
+    assert kept == [30, 200]  # the lone piece now counts, the branch still needs 40 px
+
+
+def test_lane_dash_cut_by_mask_can_be_spared():
+    seg = np.full((60, 200), ROAD, np.uint8)
+    seg[:, 150:] = MASK
+    seg[30:33, 130:150] = LANE  # the end of a dash, cut by the mask
+    seg[30:33, 60:100] = LANE  # a whole dash
+    every = morph.remove_small_touching_mask(seg, 400, 50)
+    assert np.all(every[30:33, 130:150] == MASK) and np.all(every[30:33, 60:100] == LANE)
+    spared = morph.remove_small_touching_mask(seg, 400, 50, classes=(CW, ROAD, OUT, BG))
+    assert np.array_equal(spared, seg)

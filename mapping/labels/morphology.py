@@ -25,6 +25,8 @@ ROAD = int(RoadClass.ROAD)
 OUTSIDE = int(RoadClass.OUTSIDE)
 BACKGROUND = int(RoadClass.BACKGROUND)
 
+NOT_MASK = (LANE, CROSSWALK, ROAD, OUTSIDE, BACKGROUND)
+
 _BOX3 = np.ones((3, 3), np.uint8)
 
 
@@ -178,14 +180,16 @@ def _stroke_width(labels: np.ndarray, dist: np.ndarray, i: int, r: int, c: int, 
     return 2 * float(np.median(dist[win][tight][skel])) - 1
 
 
-def remove_small_touching_mask(seg: np.ndarray, max_area: float, max_distance: float) -> np.ndarray:
+def remove_small_touching_mask(
+    seg: np.ndarray, max_area: float, max_distance: float, classes: tuple[int, ...] = NOT_MASK
+) -> np.ndarray:
     """Small components next to the mask become mask: the class is least certain there.
 
-    A same-class component (any class but mask) is removed when its area <= max_area,
-    it touches the mask and also another non-mask class (an island inside the mask is
-    step 1's business), misses the image border, and every pixel lies within
-    max_distance of the mask (max_distance <= 0 disables the removal, as in the reference).
-    All classes are judged on the input map.
+    A same-class component of one of `classes` (default: every class but mask) is
+    removed when its area <= max_area, it touches the mask and also another non-mask
+    class (an island inside the mask is step 1's business), misses the image border,
+    and every pixel lies within max_distance of the mask (max_distance <= 0 disables
+    the removal, as in the reference). All classes are judged on the input map.
     """
     out = seg.copy()
     is_mask = seg == MASK
@@ -193,7 +197,7 @@ def remove_small_touching_mask(seg: np.ndarray, max_area: float, max_distance: f
         return out
     near_mask = _dilate3(is_mask)
     found = []  # (labels, candidate pixels) per class
-    for c in (LANE, CROSSWALK, ROAD, OUTSIDE, BACKGROUND):
+    for c in classes:
         own = seg == c
         if not (own & near_mask).any():
             continue

@@ -9,18 +9,20 @@ post-processed observed mask over the unpadded grid and its coverage.
 Steps (paper, Supp. A; parameters of the reference implementation, REFERENCE.md):
  1. enclosed small components take the enclosing class
  2. over-thick lane components become road (+ symbol rule for arrows: extension)
- 3. small components touching the mask become mask
+ 3. small components touching the mask become mask (lane markings spared: extension)
  4. outside+mask smoothed (open, close, erode); 1 and 3 repeated
  5. crosswalks closed (joins zebra stripes: extension), small ones dropped,
     Suzuki-Abe outer borders (cv2.findContours) -> iterative RDP
  6. lanes dilated, thinned (Zhang-Suen) -> longest skeleton paths (two BFS, branches
-    become new lines) -> dashes joined across observed road (extension) -> iterative RDP
+    become new lines) -> dashes joined across observed road (extension) -> short lines
+    dropped (the reference drops short skeleton pieces before tracing) -> iterative RDP
  7. boundary = outside pixels on the 3x3 morphological gradient of the road surface
     (road, and by extension markings and crosswalks), thinned -> paths -> RDP
  8. dividers lying for >= 80 % of their length within 0.85 m of the boundaries or
     crosswalk areas (their union) dropped
- 9. everything clipped to the unpadded range, simplified again where clipping added
-    points, converted to metres (BevGrid.pixel_to_xy of the padded grid)
+ 9. everything clipped to the unpadded range (crosswalk slivers dropped), simplified
+    again where clipping added points, converted to metres (BevGrid.pixel_to_xy of the
+    padded grid)
 Every pixel threshold is given at 20 px/m and scaled to the raster's resolution by
 PostConfig.in_pixels (lengths linearly, areas quadratically): the reference states
 them in pixels at 20 px/m only, and they describe metric sizes (a 2 m wide blob is no
@@ -62,9 +64,11 @@ _AREA = {"scale": "area"}
 class PostConfig:
     """Post-processing parameters; `*_px` are pixels at reference_px_per_m (20 px/m).
 
-    Defaults are the reference implementation's values, except the four extensions
-    (symbol_*, crosswalk_close_px, boundary_includes_markings, join_*), which
-    conf/post/reference.yaml switches off.
+    Defaults are the reference implementation's values, except the five extensions
+    (symbol_*, mask_touch_spares_lanes, crosswalk_close_px, boundary_includes_markings,
+    join_*) and two values (lane_min_skeleton_px, crosswalk_clip_min_area_px), which
+    conf/post/reference.yaml sets back. Each departure is there for a failure of the
+    reference on the synthetic world's true BEV (mapping.labels.oracle).
     """
 
     # 1. enclosed components up to this area take the enclosing class
@@ -81,22 +85,34 @@ class PostConfig:
     # 3. small components touching the mask become mask
     mask_touch_max_area_px: float = field(default=400.0, metadata=_AREA)
     mask_touch_max_distance_px: float = field(default=50.0, metadata=_LENGTH)
+    # 3b. extension: not lane markings. Every dash is <= 400 px, so the rule removes each
+    # dash the mask cuts, and a dashed line running into unobserved land loses its end.
+    mask_touch_spares_lanes: bool = True
     # 4. outside + mask smoothing, then steps 1 (outside) and 3 again
     outside_open_px: int = field(default=10, metadata=_LENGTH)
     outside_close_px: int = field(default=20, metadata=_LENGTH)
     outside_erode_px: int = field(default=5, metadata=_LENGTH)
     repeat_enclosed_outside_max_area_px: float = field(default=2e4, metadata=_AREA)
     repeat_mask_touch_max_area_px: float = field(default=7e4, metadata=_AREA)
-    # 6. lanes
+    # 6. lanes: dilated, thinned; lines of <= lane_min_skeleton_px skeleton pixels dropped.
+    # The reference drops skeleton components of <= 50 px (2.5 m) before tracing, which
+    # removes every dash of a 2-2.5 m dashed line before it can be joined, and a lone dash
+    # (the only one of its line in range) in any case. Here the minimum applies to the
+    # joined lines (with joining on), and is 1.5 m: shorter than any dash of the world.
     lane_dilate_px: int = field(default=15, metadata=_LENGTH)
-    lane_min_skeleton_px: float = field(default=50.0, metadata=_LENGTH)
+    lane_min_skeleton_px: float = field(default=30.0, metadata=_LENGTH)  # reference: 50
     # 6b. extension: join dashes across gaps of observed road
     join_gap_px: float = field(default=200.0, metadata=_LENGTH)  # 10 m; 0 disables
     join_angle_deg: float = 15.0  # a lane change (3 m aside) needs > 16 deg even over 10 m
     join_tangent_px: float = field(default=40.0, metadata=_LENGTH)  # end direction fitted over 2 m
+    join_min_piece_px: float = field(default=10.0, metadata=_LENGTH)  # shorter skeleton pieces never join
     # 5. crosswalks (close: extension joining zebra stripes; 0 disables)
     crosswalk_close_px: int = field(default=25, metadata=_LENGTH)
     crosswalk_min_area_px: float = field(default=400.0, metadata=_AREA)
+    # 9. crosswalk parts clipped to <= this area are dropped: the GT, clipped alike, keeps
+    # slivers of a crosswalk cut by the range edge (>= 0.1 m2 seen), and RDP outlines
+    # overshoot the edge by thinner ones. Reference: 0 (keeps all)
+    crosswalk_clip_min_area_px: float = field(default=20.0, metadata=_AREA)  # 0.05 m2
     # 7. boundary
     boundary_min_area_px: float = field(default=50.0, metadata=_LENGTH)  # a 1-2 px wide band: a length
     boundary_includes_markings: bool = True  # extension; the reference uses the road class alone
@@ -180,6 +196,7 @@ def _clean(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Steps 1-4 with a pixel-scaled config; returns the class map and the observed mask."""
     seg = class_map.copy()
+    touching = tuple(c for c in morph.NOT_MASK if not (p.mask_touch_spares_lanes and c == morph.LANE))
     if observed is not None:
         seg[~observed] = morph.MASK
     with t.step("1 enclosed"):
@@ -192,7 +209,7 @@ def _clean(
             seg, p.thick_lane_kernel_px, p.symbol_min_width_px, p.symbol_width_ratio, p.symbol_max_length_px
         )
     with t.step("3 mask-touching"):
-        seg = morph.remove_small_touching_mask(seg, p.mask_touch_max_area_px, p.mask_touch_max_distance_px)
+        seg = morph.remove_small_touching_mask(seg, p.mask_touch_max_area_px, p.mask_touch_max_distance_px, touching)
     rendered = np.ones(seg.shape, bool) if observed is None else observed
     with t.step("4 smooth outside"):
         seen = rendered & (seg != morph.MASK)
@@ -200,7 +217,9 @@ def _clean(
         seg = morph.remove_enclosed(
             seg, morph.OUTSIDE, p.repeat_enclosed_outside_max_area_px, ignore=(morph.LANE, morph.CROSSWALK)
         )
-        seg = morph.remove_small_touching_mask(seg, p.repeat_mask_touch_max_area_px, p.mask_touch_max_distance_px)
+        seg = morph.remove_small_touching_mask(
+            seg, p.repeat_mask_touch_max_area_px, p.mask_touch_max_distance_px, touching
+        )
     return seg, rendered & (seg != morph.MASK)
 
 
@@ -217,6 +236,23 @@ def clean_class_map(
     grid = grid or BEV.with_resolution(PSEUDO_LABEL_RESOLUTION)
     _check_inputs(class_map, observed, grid.padded(pad_px).shape)
     return _clean(class_map, observed, cfg.in_pixels(grid.resolution), StepTimes())
+
+
+def _dividers(seg: np.ndarray, seen: np.ndarray, crosswalks: np.ndarray, p: PostConfig) -> list[np.ndarray]:
+    """Step 6: divider polylines (pixels). With joining on, the reference's minimum
+    skeleton size is applied to the joined lines, not to the single dashes: a dash
+    shorter than that would be dropped before it could be joined."""
+    joining = p.join_gap_px > 0
+    min_piece = p.join_min_piece_px if joining else p.lane_min_skeleton_px
+    lanes = morph.lane_skeleton(seg, p.lane_dilate_px, min_piece)
+    # a first path shorter than min_branch_px (a short dash) waits for the joining
+    dividers = vec.skeleton_paths(lanes, p.min_branch_px, min(min_piece, p.min_branch_px) if joining else None)
+    if joining:
+        # a dash gap is observed road or marking; the closed crosswalk (stripes and gaps) is not
+        passable = seen & ((seg == morph.ROAD) | (seg == morph.LANE)) & ~crosswalks
+        dividers = vec.join_collinear(dividers, passable, p.join_gap_px, p.join_angle_deg, p.join_tangent_px)
+        dividers = [x for x in dividers if len(x) > p.lane_min_skeleton_px]  # skeleton pixels of its pieces
+    return _simplified(dividers, p)
 
 
 def _simplified(lines: list[np.ndarray], p: PostConfig, closed: bool = False) -> list[np.ndarray]:
@@ -258,12 +294,7 @@ def postprocess(
         region = morph.crosswalk_region(seg, p.crosswalk_close_px, p.crosswalk_min_area_px)
         crossings = vec.region_polygons(region, p.max_points, p.rdp_eps_px, p.rdp_step_px, p.crosswalk_min_area_px)
     with t.step("6 dividers"):
-        lanes = morph.lane_skeleton(seg, p.lane_dilate_px, p.lane_min_skeleton_px)
-        dividers = vec.skeleton_paths(lanes, p.min_branch_px)
-        # a dash gap is observed road or marking; the closed crosswalk (stripes and gaps) is not
-        passable = seen & ((seg == morph.ROAD) | (seg == morph.LANE)) & ~region
-        dividers = vec.join_collinear(dividers, passable, p.join_gap_px, p.join_angle_deg, p.join_tangent_px)
-        dividers = _simplified(dividers, p)
+        dividers = _dividers(seg, seen, region, p)
     with t.step("7 boundaries"):
         skel = morph.boundary_skeleton(seg, p.boundary_min_area_px, cfg.boundary_includes_markings)
         boundaries = _simplified(vec.skeleton_paths(skel, p.min_branch_px), p)
@@ -271,7 +302,7 @@ def postprocess(
         dividers = vec.drop_near(dividers, boundaries, crossings, p.near_dist_px, p.near_fraction)
     with t.step("9 clip"):
         box = (pad_px, pad_px, pad_px + grid.height, pad_px + grid.width)
-        crossings = vec.clip_polygons(crossings, box, p.crosswalk_min_area_px)
+        crossings = vec.clip_polygons(crossings, box, p.crosswalk_clip_min_area_px)
         elements = (
             _to_elements(MapClass.DIVIDER, _fit(vec.clip_lines(dividers, box), p), padded)
             + _to_elements(MapClass.PED_CROSSING, _fit(crossings, p, closed=True), padded)

@@ -57,32 +57,34 @@ def _longest_path(graph: csr_matrix) -> np.ndarray:
     return np.asarray(path)
 
 
-def skeleton_paths(skel: np.ndarray, min_branch_px: float) -> list[np.ndarray]:
+def skeleton_paths(skel: np.ndarray, min_branch_px: float, min_path_px: float | None = None) -> list[np.ndarray]:
     """Ordered polylines (pixel centres) of a one-pixel-wide skeleton.
 
-    Per connected piece, the longest path is taken out; what remains splits into new
-    pieces that are treated the same way (so branches of a Y become their own lines).
-    Pieces whose longest path has fewer than min_branch_px pixels are dropped. Unlike
-    the reference, a short piece does not end the search in the rest of the component.
+    Per connected component, the longest path is taken out; what remains splits into
+    new pieces that are treated the same way (so branches of a Y become their own
+    lines). A component's first path is kept if it has >= min_path_px pixels (default:
+    min_branch_px), a branch if it has >= min_branch_px. Unlike the reference, a short
+    piece does not end the search in the rest of the component.
     """
     if not skel.any():
         return []
+    min_path_px = min_branch_px if min_path_px is None else min_path_px
     coords, graph = _pixel_graph(skel)
     _, labels = connected_components(graph, directed=True, connection="weak")
-    stack = _split(np.arange(len(coords)), labels, min_branch_px)
+    stack = [(g, True) for g in _split(np.arange(len(coords)), labels, min_path_px)]
     paths = []
     while stack:
-        nodes = stack.pop()
+        nodes, first = stack.pop()
         sub = graph[nodes][:, nodes]
         path = _longest_path(sub)
-        if len(path) < min_branch_px:
+        if len(path) < (min_path_px if first else min_branch_px):
             continue
         paths.append(coords[nodes[path]] + 0.5)
         rest = np.ones(len(nodes), bool)
         rest[path] = False
         if rest.sum() >= min_branch_px:
             _, lab = connected_components(sub[rest][:, rest], directed=True, connection="weak")
-            stack.extend(_split(nodes[rest], lab, min_branch_px))
+            stack.extend((g, False) for g in _split(nodes[rest], lab, min_branch_px))
     return paths
 
 
