@@ -8,11 +8,13 @@ Cases (sizes of the reference implementation; `--small` shrinks every one for a 
 - bev_c6: the 1360 x 760 orthographic BEV at 0.05 m/px (60 x 30 m plus 80 px per side)
   of a 14 m wide, 320 m long road band at 0.05 m (1.8 M surfels, ~380 k inside the view).
 
-For each case: warp forward, warp forward + backward (a random linear loss of features,
-depth and alpha), the same for the twin (`_render_surfels` with pixel blocks that only see
+For each case: warp forward, warp forward + backward (random cotangents of features, depth
+and alpha fed to torch.autograd.backward; "f+b+loss" also builds the linear loss
+sum(output * cotangent) and back-propagates it, ~20 more small torch ops), the same for the twin (`_render_surfels` with pixel blocks that only see
 overlapping surfels: a dense pixels x surfels evaluation in torch, not a tuned renderer),
-the warp stage breakdown (binning incl. its one host sync, raster forward, raster
-backward, projection backward) and the achieved bandwidth of a minimum-traffic model
+the warp stage breakdown (binning incl. its one host read of the key count, raster
+forward, raster backward, projection backward; each timed alone, so each includes its
+launch overhead) and the achieved bandwidth of a minimum-traffic model
 (surfel parameters read once, features of visible surfels, outputs written; backward:
 output gradients read, parameter gradients written) against a measured device-to-device
 copy. The BEV twin's forward + backward runs on a band of rows (`--bev-ref-rows`) and is
@@ -37,15 +39,17 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from engine.kernels.surfel_project import bin_splats, project_splats_bwd
+from engine.kernels.surfel_project import bin_splats
 from engine.kernels.surfel_raster import (
     OrthoCameras,
     PerspectiveCameras,
     _render_surfels,
     check_surfels,
     make_views,
+    project_splats_bwd,
     rasterize_splats_bwd,
     rasterize_splats_fwd,
+    render_splats_fwd,
     render_surfels,
 )
 from mapping.conventions import PSEUDO_LABEL_PAD_PX, BevGrid, pseudo_label_grid
@@ -146,6 +150,15 @@ def _cotangents(out, seed=0):
 
 
 def fwd_bwd(render, params, cams, cot, **kw):
+    """Forward, then backward of the given cotangents of features, depth and alpha (the renderer's cost)."""
+    ps = [p.detach().requires_grad_(True) for p in params]
+    out = render(*ps, cams, **kw)
+    torch.autograd.backward([getattr(out, n) for n in cot], list(cot.values()))
+    return ps
+
+
+def fwd_loss_bwd(render, params, cams, cot, **kw):
+    """Forward, the linear loss sum(output * cotangent) and its backward (adds ~20 small torch ops)."""
     ps = [p.detach().requires_grad_(True) for p in params]
     out = render(*ps, cams, **kw)
     loss = sum((getattr(out, n) * c).sum() for n, c in cot.items())
@@ -157,24 +170,27 @@ def stage_times(params, cams, device, warmup, reps):
     means, quats, scales, opac, feats = params
     check_surfels(*params)
     views = make_views(cams, means.dtype, means.device)
-    binning = bin_splats(means, quats, scales, opac, views)
-    fwd = rasterize_splats_fwd(feats, views, binning)
-    feat, dsum, alpha, T, last, _ = fwd
-    g = [torch.randn_like(t) for t in (feat, dsum, alpha)]
-    grads = rasterize_splats_bwd(feats, views, binning, T, last, *g)
-    gm, gq, gs = torch.zeros_like(means), torch.zeros_like(quats), torch.zeros_like(scales)
+    binning, fwd = render_splats_fwd(means, quats, scales, opac, feats, views, need_grad=True)
+    feat, depth, alpha, T, last, _ = fwd
+    g = [torch.randn_like(t) for t in (feat, depth, alpha)]
+    grad_slot = rasterize_splats_bwd(feats, views, binning, depth, alpha, T, last, *g)
     stats = {
         "visible": int((binning.counts > 0).sum()),
         "tile_keys": binning.num_keys,
+        "key_capacity": binning.capacity,
         "tiles_per_view": views.tiles_per_view,
         "mean_list_length": float(binning.num_keys / max(1, views.num_views * views.tiles_per_view)),
     }
+
+    def bin_once():  # binning including its one host read of the key count
+        bin_splats(means, quats, scales, opac, feats, views).resolve()
+
     times = {
-        "bin_ms": median_time(lambda: bin_splats(means, quats, scales, opac, views), device, warmup, reps) * 1e3,
+        "bin_ms": median_time(bin_once, device, warmup, reps) * 1e3,
         "raster_fwd_ms": median_time(lambda: rasterize_splats_fwd(feats, views, binning), device, warmup, reps) * 1e3,
-        "raster_bwd_ms": median_time(lambda: rasterize_splats_bwd(feats, views, binning, T, last, *g), device, warmup,
-                                     reps) * 1e3,
-        "project_bwd_ms": median_time(lambda: project_splats_bwd(grads[0], quats, scales, views, binning, gm, gq, gs),
+        "raster_bwd_ms": median_time(lambda: rasterize_splats_bwd(feats, views, binning, depth, alpha, T, last, *g),
+                                     device, warmup, reps) * 1e3,
+        "project_bwd_ms": median_time(lambda: project_splats_bwd(grad_slot, quats, scales, feats, views, binning),
                                       device, warmup, reps) * 1e3,
     }
     return stats, times
@@ -197,6 +213,7 @@ def bench_case(name, params, cams, args, ref_cams=None):
     with torch.no_grad():
         t_fwd = median_time(lambda: render_surfels(*params, cams), dev, warm, reps)
     t_fb = median_time(lambda: fwd_bwd(render_surfels, params, cams, cot), dev, warm, reps)
+    t_fb_loss = median_time(lambda: fwd_loss_bwd(render_surfels, params, cams, cot), dev, warm, reps)
     blk = dict(pixel_block=args.ref_block)
     with torch.no_grad():
         out = render_surfels(*params, cams)
@@ -211,7 +228,8 @@ def bench_case(name, params, cams, args, ref_cams=None):
     fwd_b, bwd_b = traffic_bytes(params, cams, stats["visible"])
     return dict(
         case=name, width=cams.width, height=cams.height, channels=params[4].shape[1], surfels=params[0].shape[0],
-        **stats, warp_fwd_ms=t_fwd * 1e3, warp_fwd_bwd_ms=t_fb * 1e3, ref_fwd_ms=t_ref_fwd * 1e3,
+        **stats, warp_fwd_ms=t_fwd * 1e3, warp_fwd_bwd_ms=t_fb * 1e3, warp_fwd_loss_bwd_ms=t_fb_loss * 1e3,
+        ref_fwd_ms=t_ref_fwd * 1e3,
         ref_fwd_bwd_ms=t_ref_fb * 1e3, ref_fwd_bwd_scaled_from_rows=rc.height if ref_cams is not None else None,
         speedup_fwd=t_ref_fwd / t_fwd, speedup_fwd_bwd=t_ref_fb / t_fb, **stages,
         fwd_gbps=fwd_b / t_fwd / 1e9, fwd_bwd_gbps=(fwd_b + bwd_b) / t_fb / 1e9, max_abs_err_vs_twin=err,
@@ -308,12 +326,13 @@ def main() -> int:
     print("targets:", json.dumps(result["targets"]))
     print(f"\ndevice: {result['device']}   copy bandwidth: {result['copy_gbps']:.1f} GB/s   "
           f"(times: medians in ms; twin fwd+bwd of bev scaled from {ref_rows} rows)")
-    head = ["case", "WxH", "C", "surfels", "visible", "keys", "warp fwd", "warp f+b", "twin fwd", "twin f+b",
+    head = ["case", "WxH", "C", "surfels", "visible", "keys", "warp fwd", "warp f+b", "f+b+loss", "twin fwd", "twin f+b",
             "x fwd", "x f+b", "bin", "ras fwd", "ras bwd", "proj bwd", "GB/s f+b", "% copy"]
     print(" | ".join(head))
     for r in rows:
         vals = [r["case"], f"{r['width']}x{r['height']}", r["channels"], r["surfels"], r["visible"], r["tile_keys"],
-                f"{r['warp_fwd_ms']:.3f}", f"{r['warp_fwd_bwd_ms']:.3f}", f"{r['ref_fwd_ms']:.1f}",
+                f"{r['warp_fwd_ms']:.3f}", f"{r['warp_fwd_bwd_ms']:.3f}", f"{r['warp_fwd_loss_bwd_ms']:.3f}",
+                f"{r['ref_fwd_ms']:.1f}",
                 f"{r['ref_fwd_bwd_ms']:.1f}", f"{r['speedup_fwd']:.0f}", f"{r['speedup_fwd_bwd']:.0f}",
                 f"{r['bin_ms']:.3f}", f"{r['raster_fwd_ms']:.3f}", f"{r['raster_bwd_ms']:.3f}",
                 f"{r['project_bwd_ms']:.3f}", f"{r['fwd_bwd_gbps']:.1f}",

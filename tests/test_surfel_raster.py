@@ -290,6 +290,48 @@ def test_deterministic(device, rng):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
 
 
+@pytest.mark.parametrize("used", ["features", "depth", "alpha"])
+def test_gradient_of_one_output(device, rng, used):
+    """Only one output in the loss: the others (and median_depth) reach the backward as None."""
+    dt = torch.float64
+    params = _random_persp_scene(rng, 30, dt, device)
+    cams = _persp(dt, device)
+    grads = []
+    for render in (render_surfels, _render_surfels):
+        p = [t.clone().requires_grad_(True) for t in params]
+        (getattr(render(*p, cams), used) * 0.5).sum().backward()
+        grads.append([torch.zeros_like(t) if t.grad is None else t.grad for t in p])  # twin: None if unused
+    for a, b in zip(*grads):  # float64: rounding-level agreement, as in the twin comparisons
+        _compare(a, b, 1e-9, 1 - 1e-9, 1e-9 * max(1.0, b.abs().max().item()), f"grad via {used}")
+
+
+def test_key_buffer_paths_agree(device, rng):
+    """Exact key buffers, padded ones (a remembered capacity) and an overflowing capacity (re-binned)."""
+    from engine.kernels import surfel_project
+
+    params = _random_persp_scene(rng, 60, torch.float32, device)
+    cams = _persp(torch.float32, device)
+    config = (str(params[0].device), False, 2, W, H)
+    runs = []
+    for capacity in (None, 100_000, 8):  # new camera configuration, padded, overflow
+        surfel_project._KEY_CAPACITY.pop(config, None)
+        if capacity is not None:
+            surfel_project._KEY_CAPACITY[config] = capacity
+        p = [t.clone().requires_grad_(True) for t in params]
+        out = render_surfels(*p, cams)
+        _loss(out, np.random.default_rng(3)).backward()
+        runs.append((out, [t.grad for t in p], surfel_project._KEY_CAPACITY[config]))
+    remembered = runs[0][2]  # the count of the exact run, rounded up
+    assert runs[1][2] == remembered < 100_000  # the padded run read its count and shrank the capacity
+    assert runs[2][2] == remembered > 8  # the overflowing run re-binned exactly
+    for out, grads, _ in runs[1:]:
+        for name in OUTPUTS:  # the padding sorts after every key: the same lists, the same image
+            assert torch.equal(getattr(out, name), getattr(runs[0][0], name)), name
+        for a, b in zip(grads, runs[0][1]):
+            # the same sums; on CUDA the atomics add them in another order (a few ulp)
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item())
+
+
 def test_input_validation():
     ok = _tensors([np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.ones((2, 2)), np.ones(2), np.ones((2, 3))],
                   torch.float32, "cpu")

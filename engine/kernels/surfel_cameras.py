@@ -12,7 +12,8 @@ Frames and units (metres, pixels):
 
 Every view of one record shares the image size and the depth range (near, far). The
 tensors may be float32 or float64; the renderer casts them to the surfels' dtype and
-device per call (keep them on the surfels' device: a host-to-device copy blocks). Keep
+device (keep them on the surfels' device: a host-to-device copy blocks) and memoises the
+result on the record (recomputed if a tensor is changed in place). Keep
 world coordinates local (tens to hundreds of metres): float32 poses of coordinates of
 kilometres lose millimetres.
 """
@@ -40,6 +41,21 @@ def _as_f64(x) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         return x.detach().to("cpu", torch.float64)
     return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+def _cached_view_params(cams, sources: tuple, dtype: torch.dtype, device, make):
+    """view_params memoised on the (frozen) camera record, keyed by dtype, device and the source
+    tensors' version counters (an in-place change of a source tensor recomputes them)."""
+    cache = cams.__dict__.get("_view_params")
+    if cache is None:
+        cache = {}
+        object.__setattr__(cams, "_view_params", cache)
+    key = (dtype, device, *(t._version for t in sources))
+    hit = cache.get(key)
+    if hit is None:
+        cache.clear()  # one entry per (dtype, device) in practice; stale versions go
+        hit = cache[key] = make()
+    return hit
 
 
 def _check_size(owner: str, width: int, height: int, near: float, far: float, min_near: float) -> None:
@@ -85,10 +101,14 @@ class PerspectiveCameras:
         return cls(k.to(device, dtype), torch.linalg.inv(c2w).to(device, dtype), int(width), int(height), near, far)
 
     def view_params(self, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
-        """(world_to_cam (V, 4, 4), (fx, fy, cx, cy) (V, 4)) as contiguous tensors of dtype on device."""
-        k = self.intrinsics.to(device, dtype)
-        intr = torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=-1).contiguous()
-        return self.world_to_cam.to(device, dtype).contiguous(), intr
+        """(world_to_cam (V, 4, 4), (fx, fy, cx, cy) (V, 4)) as contiguous tensors of dtype on device (read-only)."""
+
+        def make():
+            k = self.intrinsics.to(device, dtype)
+            intr = torch.stack([k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2]], dim=-1).contiguous()
+            return self.world_to_cam.to(device, dtype).contiguous(), intr
+
+        return _cached_view_params(self, (self.intrinsics, self.world_to_cam), dtype, device, make)
 
 
 @dataclass(frozen=True)
@@ -138,12 +158,17 @@ class OrthoCameras:
         )
 
     def view_params(self, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
-        """(world_to_cam (V, 4, 4), (fx, fy, cx, cy) (V, 4)) with fx = fy = 1 / mpp, (cx, cy) the image centre."""
-        # filled on the device: a tensor built from a Python list would be a blocking host copy
-        intr = torch.full((self.num_views, 4), 1.0 / self.metres_per_pixel, dtype=dtype, device=device)
-        intr[:, 2] = 0.5 * self.width
-        intr[:, 3] = 0.5 * self.height
-        return self.world_to_cam.to(device, dtype).contiguous(), intr
+        """(world_to_cam (V, 4, 4), (fx, fy, cx, cy) (V, 4)) with fx = fy = 1 / mpp, (cx, cy) the image centre
+        (read-only)."""
+
+        def make():
+            # filled on the device: a tensor built from a Python list would be a blocking host copy
+            intr = torch.full((self.num_views, 4), 1.0 / self.metres_per_pixel, dtype=dtype, device=device)
+            intr[:, 2] = 0.5 * self.width
+            intr[:, 3] = 0.5 * self.height
+            return self.world_to_cam.to(device, dtype).contiguous(), intr
+
+        return _cached_view_params(self, (self.world_to_cam,), dtype, device, make)
 
 
 Cameras = PerspectiveCameras | OrthoCameras

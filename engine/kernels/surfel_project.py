@@ -23,23 +23,33 @@ Culling (a view does not see a surfel): centre depth outside (near, far), opacit
 or the cut-off disc u^2 + v^2 <= 2 ln(255 opacity) (outside it alpha < 1/255) not entirely
 beyond the near plane. The pixel box of the projected disc (exact, from the dual conic)
 united with the low-pass disc and padded by 1 px covers every pixel with alpha >= 1/255,
-so binning never changes the image.
+so binning never changes the image, and the rasteriser skips a splat at pixels outside its
+box before evaluating it.
 
 Binning: count the 16 x 16 tiles each (view, surfel) touches, inclusive scan, emit one key
-per touched tile, key = (view * tiles_per_view + tile) << 32 | float32 bits of centre depth
-(depth > 0, so the bits sort like the value), stable radix sort, per-tile [start, end).
-The splat of (v, n) is stored once, at slot = first key index of (v, n).
+per touched tile, key = (view * tiles_per_view + tile) << D | (float32 bits of centre depth -
+float32 bits of near) (near < depth < far, so the offset sorts like the depth and fits D =
+bit_length(bits(far) - bits(near)) bits), stable radix sort of the tile + D low bits, then one
+pass over the sorted keys writes per-tile [start, end) and gathers every key's splat record
+(pixel rect, P, per-splat constants) into key order, so the rasteriser reads contiguous records
+without an indirection. The splat of (v, n) is computed once, at slot = first key index of
+(v, n); gradients are accumulated per slot. Equal keys keep slot order, i.e. ascending surfel
+index. The key buffers are sized by a capacity remembered per camera configuration (CUDA: no
+host sync before the sort; unused entries hold a sentinel key that sorts last); the true key
+count is read back once the caller has queued the rasteriser, and an overflow re-bins with
+the exact count (`Binning.resolve`).
 """
 
 # no `from __future__ import annotations`: warp evaluates kernel annotations against closures
 
 import functools
-from dataclasses import dataclass
+import struct
+from dataclasses import dataclass, field
 
 import torch
 import warp as wp
 
-from engine.kernels.device import on_torch_stream, warp_device
+from engine.kernels.launch import Launcher, desc, desc2d, exec_of
 
 TILE = 16  # pixels per tile side; one CUDA block of 256 threads rasterises one tile
 ALPHA_MIN = 1.0 / 255.0  # contributions below are skipped (and bound the footprint)
@@ -50,7 +60,11 @@ RHO3_MAX = 1e10  # ray nearly parallel to the surfel plane: ray-splat intersecti
 GRAZE_COS = 1e-3  # |cos(ray, surfel normal)| below this: the intersection is ill-conditioned
 QUAT_EPS = 1e-12  # as torch.nn.functional.normalize
 CUT_MARGIN = 1e-3  # rho beyond 2 ln(255 o) + margin is rejected before exp: surely alpha < 1/255
-AUX = 5  # per-slot record: opacity, grazing threshold, projected centre x, y, rho cut-off
+AUX = 5  # per-splat constants: opacity, grazing threshold, projected centre x, y, rho cut-off
+REC = 5  # splat record = 5 x vec4: rect (col0, row0, col1, row1), P (9), opacity, graze, cut, cx, cy, 0, 0
+# (key-ordered records append the surfel's features, padded to whole vec4: rec_stride = REC + ceil(C / 4))
+CAPACITY_SLACK = 1.25  # key buffers are sized 25 % above the last count of the same camera setup
+CAPACITY_ROUND = 4096
 
 
 def wp_float(dtype: torch.dtype):
@@ -59,6 +73,47 @@ def wp_float(dtype: torch.dtype):
     if dtype == torch.float64:
         return wp.float64
     raise TypeError(f"surfel kernels need float32 or float64, got {dtype}")
+
+
+def _native_load4(F):
+    """vec4 load of a record; on CUDA float32 one 16-byte read-only load (records are 16-byte aligned)."""
+    vec4 = wp.types.vector(4, F)
+    if F == wp.float32:
+        snippet = """
+#if defined(__CUDA_ARCH__)
+    const float4 q = __ldg(reinterpret_cast<const float4*>(a.data) + i);
+    return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
+#else
+    return a.data[i];
+#endif
+"""
+    else:
+        snippet = "return a.data[i];"
+
+    @wp.func_native(snippet)
+    def load4(a: wp.array(dtype=vec4), i: int) -> vec4: ...
+
+    return load4
+
+
+def _native_store4(F):
+    """vec4 store of a record; on CUDA float32 one 16-byte store (records are 16-byte aligned)."""
+    vec4 = wp.types.vector(4, F)
+    if F == wp.float32:
+        snippet = """
+#if defined(__CUDA_ARCH__)
+    reinterpret_cast<float4*>(a.data)[i] = make_float4(v.c[0], v.c[1], v.c[2], v.c[3]);
+#else
+    a.data[i] = v;
+#endif
+"""
+    else:
+        snippet = "a.data[i] = v;"
+
+    @wp.func_native(snippet)
+    def store4(a: wp.array(dtype=vec4), i: int, v: vec4): ...
+
+    return store4
 
 
 @functools.cache
@@ -254,8 +309,72 @@ def splat_funcs(F):
                 gP[2, 2] = g_depth - (g_cx * mx + g_cy * my) / wr[2]
         return gP, g_o
 
+    @wp.func
+    def tangents_bwd(quat: vec4, scale: vec2, g_tu: vec3, g_tv: vec3) -> tuple[vec4, vec2]:
+        """(dL/dquat, dL/dscale) from the world-frame gradients of the scaled tangents s_u t_u, s_v t_v."""
+        qlen = wp.length(quat)
+        inv = F(1.0) / wp.max(qlen, F(QUAT_EPS))
+        qn = quat * inv
+        r1, r2 = quat_tangents(qn)
+        g_scale = vec2(wp.dot(r1, g_tu), wp.dot(r2, g_tv))
+        g1 = g_tu * scale[0]
+        g2 = g_tv * scale[1]
+        w, x, y, z = qn[0], qn[1], qn[2], qn[3]
+        two = F(2.0)
+        four = F(4.0)
+        # d r1 / d(w, x, y, z) and d r2 / d(w, x, y, z), dotted with the column gradients
+        gw = wp.dot(g1, vec3(F(0.0), two * z, -two * y)) + wp.dot(g2, vec3(-two * z, F(0.0), two * x))
+        gx = wp.dot(g1, vec3(F(0.0), two * y, two * z)) + wp.dot(g2, vec3(two * y, -four * x, two * w))
+        gy = wp.dot(g1, vec3(-four * y, two * x, -two * w)) + wp.dot(g2, vec3(two * x, F(0.0), two * z))
+        gz = wp.dot(g1, vec3(-four * z, two * w, two * x)) + wp.dot(g2, vec3(-two * w, -four * z, two * y))
+        gq = vec4(gw, gx, gy, gz)
+        if qlen > F(QUAT_EPS):
+            gq = (gq - qn * wp.dot(qn, gq)) * inv
+        else:
+            gq = gq * inv
+        return gq, g_scale
+
+    load4 = _native_load4(F)
+
+    store4 = _native_store4(F)
+
+    @wp.func
+    def store_splat(rec: wp.array(dtype=vec4), slot: int, P: mat33, aux: aux_t, r: wp.vec4i):
+        b = REC * slot
+        store4(rec, b, vec4(F(r[0]), F(r[1]), F(r[2]), F(r[3])))
+        store4(rec, b + 1, vec4(P[0, 0], P[0, 1], P[0, 2], P[1, 0]))
+        store4(rec, b + 2, vec4(P[1, 1], P[1, 2], P[2, 0], P[2, 1]))
+        store4(rec, b + 3, vec4(P[2, 2], aux[0], aux[1], aux[4]))
+        store4(rec, b + 4, vec4(aux[2], aux[3], F(0.0), F(0.0)))
+
+    @wp.func
+    def load_rect(rec: wp.array(dtype=vec4), b: int) -> vec4:
+        """Pixel box of the record starting at vec4 index b."""
+        return load4(rec, b)
+
+    @wp.func
+    def load_splat(rec: wp.array(dtype=vec4), b: int) -> tuple[mat33, aux_t]:
+        """(P, aux) of the record starting at vec4 index b."""
+        q1 = load4(rec, b + 1)
+        q2 = load4(rec, b + 2)
+        q3 = load4(rec, b + 3)
+        q4 = load4(rec, b + 4)
+        P = mat33(q1[0], q1[1], q1[2], q1[3], q2[0], q2[1], q2[2], q2[3], q3[0])
+        return P, aux_t(q3[1], q3[2], q4[0], q4[1], q3[3])
+
+    @wp.func
+    def in_rect(r: vec4, col: F, row: F) -> bool:
+        return col >= r[0] and col <= r[2] and row >= r[1] and row <= r[3]
+
     return {
+        "store_splat": store_splat,
+        "load4": load4,
+        "store4": store4,
+        "load_rect": load_rect,
+        "load_splat": load_splat,
+        "in_rect": in_rect,
         "quat_tangents": quat_tangents,
+        "tangents_bwd": tangents_bwd,
         "splat_camera": splat_camera,
         "splat_pixel_rect": splat_pixel_rect,
         "eval_splat": eval_splat,
@@ -274,40 +393,51 @@ def _project_kernels(F):
     mat33 = wp.types.matrix((3, 3), F)
     mat44 = wp.types.matrix((4, 4), F)
     fn = splat_funcs(F)
-    splat_camera, splat_pixel_rect, quat_tangents = fn["splat_camera"], fn["splat_pixel_rect"], fn["quat_tangents"]
-    splat_aux, aux_t = fn["splat_aux"], fn["aux_t"]
+    splat_camera, splat_pixel_rect, splat_aux = fn["splat_camera"], fn["splat_pixel_rect"], fn["splat_aux"]
+    store_splat, load4, store4 = fn["store_splat"], fn["load4"], fn["store4"]
     module = f"surfel_project_{F.__name__}"
 
     @wp.kernel(enable_backward=False, module=module)
     def count_splat_tiles_kernel(
         means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), scales: wp.array(dtype=vec2),
         opacities: wp.array(dtype=F), w2c: wp.array(dtype=mat44), intr: wp.array(dtype=vec4), ortho: int,
-        near: F, far: F, width: int, height: int, counts: wp.array(dtype=wp.int32),
+        near: F, far: F, width: int, height: int, num_items: int, counts: wp.array(dtype=wp.int32),
+        ranges: wp.array2d(dtype=wp.int32), keys: wp.array(dtype=wp.int64), fill: int, sentinel: wp.int64,
     ):
-        v, n = wp.tid()
-        out = v * means.shape[0] + n
+        i = wp.tid()
+        # folded in here to save launches: empty tile ranges, padding keys (sort after every real key)
+        if i < ranges.shape[0]:
+            ranges[i, 0] = 0
+            ranges[i, 1] = 0
+        if i < fill:
+            keys[i] = sentinel
+        if i >= num_items:
+            return
+        N = means.shape[0]
+        v = i // N
+        n = i - v * N
         view = w2c[v]
         mu = means[n]
         # cheap depth cull first: most surfels of a large field are behind or far away
         mz = view[2, 0] * mu[0] + view[2, 1] * mu[1] + view[2, 2] * mu[2] + view[2, 3]
         if not (mz > near and mz < far):
-            counts[out] = 0
+            counts[i] = 0
             return
         P = splat_camera(mu, quats[n], scales[n], view)
         r = splat_pixel_rect(P, opacities[n], intr[v], ortho, near, far, width, height)
         if r[2] < r[0]:
-            counts[out] = 0
+            counts[i] = 0
             return
-        counts[out] = (r[2] // TILE - r[0] // TILE + 1) * (r[3] // TILE - r[1] // TILE + 1)
+        counts[i] = (r[2] // TILE - r[0] // TILE + 1) * (r[3] // TILE - r[1] // TILE + 1)
 
     @wp.kernel(enable_backward=False, module=module)
     def emit_splat_keys_kernel(
         means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), scales: wp.array(dtype=vec2),
         opacities: wp.array(dtype=F), w2c: wp.array(dtype=mat44), intr: wp.array(dtype=vec4), ortho: int,
-        near: F, far: F, width: int, height: int, tiles_x: int, tiles_per_view: int,
-        counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
-        keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32),
-        splat_P: wp.array(dtype=mat33), splat_aux_out: wp.array(dtype=aux_t), splat_id: wp.array(dtype=wp.int32),
+        near: F, far: F, width: int, height: int, tiles_x: int, tiles_per_view: int, depth_base: int,
+        depth_bits: int, capacity: int, counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+        keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), slot_rec: wp.array(dtype=vec4),
+        slot_id: wp.array(dtype=wp.int32),
     ):
         v, n = wp.tid()
         idx = v * means.shape[0] + n
@@ -315,83 +445,68 @@ def _project_kernels(F):
         if count == 0:
             return
         slot = offsets[idx] - count  # offsets is the inclusive scan
+        if slot >= capacity:  # overflow: nothing past the buffers is written, the caller re-bins
+            return
         P = splat_camera(means[n], quats[n], scales[n], w2c[v])
         o = opacities[n]
-        r = splat_pixel_rect(P, o, intr[v], ortho, near, far, width, height)
-        splat_P[slot] = P
-        splat_aux_out[slot] = splat_aux(P, o, intr[v], ortho)
-        splat_id[slot] = n
-        depth_bits = wp.int64(wp.cast(wp.float32(P[2, 2]), wp.int32))
+        K = intr[v]
+        r = splat_pixel_rect(P, o, K, ortho, near, far, width, height)
+        store_splat(slot_rec, slot, P, splat_aux(P, o, K, ortho), r)
+        slot_id[slot] = n
+        # near < depth, so the float32 bits of depth are >= those of near (monotone rounding)
+        dkey = wp.int64(wp.cast(wp.float32(P[2, 2]), wp.int32) - depth_base)
         k = slot
         for ty in range(r[1] // TILE, r[3] // TILE + 1):
             for tx in range(r[0] // TILE, r[2] // TILE + 1):
-                tile = v * tiles_per_view + ty * tiles_x + tx
-                keys[k] = (wp.int64(tile) << wp.int64(32)) | depth_bits
-                values[k] = slot
+                if k < capacity:
+                    tile = v * tiles_per_view + ty * tiles_x + tx
+                    keys[k] = (wp.int64(tile) << wp.int64(depth_bits)) | dkey
+                    values[k] = slot
                 k += 1
 
     @wp.kernel(enable_backward=False, module=module)
-    def find_tile_ranges_kernel(keys: wp.array(dtype=wp.int64), count: int, ranges: wp.array2d(dtype=wp.int32)):
+    def gather_tile_lists_kernel(
+        keys: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int32), count: int, depth_bits: int,
+        num_tiles: int, slot_rec: wp.array(dtype=vec4), slot_id: wp.array(dtype=wp.int32),
+        features: wp.array(dtype=F), channels: int, rec_stride: int, ranges: wp.array2d(dtype=wp.int32),
+        rec: wp.array(dtype=vec4), rec_slot: wp.array(dtype=wp.int32), grad_slot: wp.array(dtype=vec4),
+        grad_width: int,
+    ):
         i = wp.tid()
-        tile = int(keys[i] >> wp.int64(32))
+        if grad_slot.shape[0] > 0:  # per-slot gradient records of the backward start at zero
+            g4 = grad_width // 4
+            for j in range(g4):
+                store4(grad_slot, i * g4 + j, vec4())
+        shift = wp.int64(depth_bits)
+        tile = int(keys[i] >> shift)
+        if tile >= num_tiles:  # padding
+            return
         if i == 0:
             ranges[tile, 0] = 0
-        elif int(keys[i - 1] >> wp.int64(32)) != tile:
+        elif int(keys[i - 1] >> shift) != tile:
             ranges[tile, 0] = i
         if i == count - 1:
             ranges[tile, 1] = count
-        elif int(keys[i + 1] >> wp.int64(32)) != tile:
+        elif int(keys[i + 1] >> shift) != tile:
             ranges[tile, 1] = i + 1
-
-    @wp.kernel(enable_backward=False, module=module)
-    def project_splats_bwd_kernel(
-        quats: wp.array(dtype=vec4), scales: wp.array(dtype=vec2), w2c: wp.array(dtype=mat44),
-        counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), grad_P: wp.array(dtype=mat33),
-        grad_means: wp.array(dtype=vec3), grad_quats: wp.array(dtype=vec4), grad_scales: wp.array(dtype=vec2),
-    ):
-        v, n = wp.tid()
-        idx = v * quats.shape[0] + n
-        count = counts[idx]
-        if count == 0:
-            return
-        gP = grad_P[offsets[idx] - count]
-        view = w2c[v]
-        rot = mat33(view[0, 0], view[0, 1], view[0, 2], view[1, 0], view[1, 1], view[1, 2], view[2, 0], view[2, 1],
-                    view[2, 2])
-        rt = wp.transpose(rot)
-        g_tu = rt @ vec3(gP[0, 0], gP[1, 0], gP[2, 0])  # world-frame gradient of s_u * t_u
-        g_tv = rt @ vec3(gP[0, 1], gP[1, 1], gP[2, 1])
-        wp.atomic_add(grad_means, n, rt @ vec3(gP[0, 2], gP[1, 2], gP[2, 2]))
-        q = quats[n]
-        qlen = wp.length(q)
-        inv = F(1.0) / wp.max(qlen, F(QUAT_EPS))
-        qn = q * inv
-        r1, r2 = quat_tangents(qn)
-        s = scales[n]
-        wp.atomic_add(grad_scales, n, vec2(wp.dot(r1, g_tu), wp.dot(r2, g_tv)))
-        g1 = g_tu * s[0]
-        g2 = g_tv * s[1]
-        w, x, y, z = qn[0], qn[1], qn[2], qn[3]
-        two = F(2.0)
-        four = F(4.0)
-        # d r1 / d(w, x, y, z) and d r2 / d(w, x, y, z), dotted with the column gradients
-        gw = wp.dot(g1, vec3(F(0.0), two * z, -two * y)) + wp.dot(g2, vec3(-two * z, F(0.0), two * x))
-        gx = wp.dot(g1, vec3(F(0.0), two * y, two * z)) + wp.dot(g2, vec3(two * y, -four * x, two * w))
-        gy = wp.dot(g1, vec3(-four * y, two * x, -two * w)) + wp.dot(g2, vec3(two * x, F(0.0), two * z))
-        gz = wp.dot(g1, vec3(-four * z, two * w, two * x)) + wp.dot(g2, vec3(-two * w, -four * z, two * y))
-        gq = vec4(gw, gx, gy, gz)
-        if qlen > F(QUAT_EPS):
-            gq = (gq - qn * wp.dot(qn, gq)) * inv
-        else:
-            gq = gq * inv
-        wp.atomic_add(grad_quats, n, gq)
+        slot = values[i]
+        b = rec_stride * i
+        for j in range(REC):
+            store4(rec, b + j, load4(slot_rec, REC * slot + j))
+        # the surfel's features follow (padded to whole vec4): no dependent loads in the rasteriser
+        nb = slot_id[slot] * channels
+        for q in range(rec_stride - REC):
+            f = vec4()
+            for c in range(4):
+                if 4 * q + c < channels:
+                    f[c] = features[nb + 4 * q + c]
+            store4(rec, b + REC + q, f)
+        rec_slot[i] = slot
 
     return {
-        "count": count_splat_tiles_kernel,
-        "emit": emit_splat_keys_kernel,
-        "ranges": find_tile_ranges_kernel,
-        "bwd": project_splats_bwd_kernel,
-        "types": (vec2, vec3, vec4, mat33, mat44, aux_t),
+        "count": Launcher(count_splat_tiles_kernel),
+        "emit": Launcher(emit_splat_keys_kernel),
+        "gather": Launcher(gather_tile_lists_kernel),
     }
 
 
@@ -423,79 +538,166 @@ class ViewBatch:
     def tiles_per_view(self) -> int:
         return self.tiles_x * self.tiles_y
 
+    def depth_key(self) -> tuple[int, int]:
+        """(float32 bits of near, D): depth key = bits(float32 depth) - bits(near) fits D bits."""
+        bits = lambda x: struct.unpack("<i", struct.pack("<f", x))[0]  # noqa: E731
+        base = bits(max(self.near, 0.0))
+        return base, max(1, (bits(min(self.far, 3.0e38)) - base).bit_length())
 
-@dataclass(frozen=True)
+
+def grad_width(channels: int) -> int:
+    """Per-slot gradient record: dL/dP (9, row-major), dL/dopacity, dL/dfeatures (C), padded to 16 or 32k."""
+    m = 10 + channels
+    return 16 if m <= 16 else 32 * (-(-m // 32))
+
+
+@dataclass
 class Binning:
-    """Sorted per-tile splat lists of one render call (all on the surfels' device)."""
+    """Sorted per-tile splat lists of one render call (all on the surfels' device).
+
+    Entries [num_keys, capacity) of the key-ordered arrays are padding. Unless binned exactly,
+    `num_keys` is None until `resolve()` (on CUDA that waits for the key count copied back
+    after the scan, not for the rest of the stream).
+    """
 
     counts: torch.Tensor  # (V * N,) int32 tiles touched by (v, n), 0 if culled
     offsets: torch.Tensor  # (V * N,) int32 inclusive scan of counts; splat slot = offsets - counts
-    values: torch.Tensor  # (K,) int32 splat slot per sorted key
-    ranges: torch.Tensor  # (V * tiles_per_view, 2) int32 [start, end) into values
-    splat_P: torch.Tensor  # (K, 3, 3) camera-space splat per slot (unused slots are garbage)
-    splat_aux: torch.Tensor  # (K, AUX) per slot: opacity, grazing threshold, centre pixel x, y, rho cut-off
-    splat_id: torch.Tensor  # (K,) int32 surfel index per slot
+    ranges: torch.Tensor  # (V * tiles_per_view, 2) int32 [start, end) into the key-ordered arrays
+    rec: torch.Tensor  # (capacity * rec_stride, 4) records in key order: REC splat vec4, then features
+    rec_stride: int  # vec4 per record
+    rec_slot: torch.Tensor  # (capacity,) int32 slot of each key's splat (index of its per-slot gradients)
+    grad_slot: torch.Tensor | None  # (capacity, grad_width(C)) zeroed gradient records if requested
+    capacity: int
+    num_keys: int | None
+    grad_used: bool = False  # grad_slot holds a backward's sums (it is zero until then)
+    _config: tuple = ()
+    _pending: tuple | None = field(default=None, repr=False)  # (count readback, event, pool) until resolved
 
-    @property
-    def num_keys(self) -> int:
-        return int(self.values.shape[0])
+    def resolve(self) -> bool:
+        """Read the key count; False if it overflowed the capacity (then the lists are incomplete)."""
+        if self._pending is not None:
+            host, event, pool = self._pending
+            if event is not None:
+                wp.synchronize_event(event)
+            self.num_keys = int(host[0])
+            if pool is not None:
+                pool.append((host, event))
+            self._pending = None
+            _remember_capacity(self._config, self.num_keys, self.capacity)
+        return self.num_keys <= self.capacity
 
 
-def wp_view(t: torch.Tensor, dtype=None):
-    """Bare warp descriptor of a contiguous tensor (no copy, no .grad allocation).
+_KEY_CAPACITY: dict[tuple, int] = {}  # camera configuration -> key buffer size for its next call
+_SORT_SCRATCH: dict[tuple, tuple] = {}  # (device, stream) -> key/value buffers of the radix sort
+_READBACK: dict[tuple, list] = {}  # (device, stream) -> free (pinned int32, warp event) pairs
 
-    It skips warp's launch-time shape checks: callers pass exactly the kernel's ndim.
+
+def _round_capacity(n: int) -> int:
+    return max(CAPACITY_ROUND, -(-int(n * CAPACITY_SLACK) // CAPACITY_ROUND) * CAPACITY_ROUND)
+
+
+def _remember_capacity(config: tuple, num_keys: int, capacity: int) -> None:
+    # grow past an overflow, shrink when less than half is used; otherwise keep (no reallocation churn)
+    if num_keys > capacity or 2 * num_keys < capacity:
+        _KEY_CAPACITY[config] = _round_capacity(num_keys)
+
+
+def _sort_buffers(device, stream, capacity: int, tdev):
+    """Key/value buffers of 2 * capacity (the radix sort's double buffer), reused per stream."""
+    key = (str(device), stream.cuda_stream if stream is not None else 0)
+    buf = _SORT_SCRATCH.get(key)
+    if buf is None or buf[0].shape[0] < 2 * capacity:
+        n = 2 * _round_capacity(capacity)
+        keys = torch.empty(n, dtype=torch.int64, device=tdev)
+        values = torch.empty(n, dtype=torch.int32, device=tdev)
+        buf = (keys, values, wp.from_torch(keys, requires_grad=False), wp.from_torch(values, requires_grad=False))
+        _SORT_SCRATCH[key] = buf
+    return buf
+
+
+def _read_count_async(offsets: torch.Tensor, device, stream) -> tuple:
+    """Queue the copy of the key count to the host; (host tensor, event to wait on, pool to return them to)."""
+    if not device.is_cuda:
+        return offsets[-1:], None, None
+    pool = _READBACK.setdefault((str(device), stream.cuda_stream), [])
+    host, event = pool.pop() if pool else (torch.empty(1, dtype=torch.int32, pin_memory=True), wp.Event(device))
+    host.copy_(offsets[-1:], non_blocking=True)
+    stream.record_event(event)
+    return host, event, pool
+
+
+_NO_ARRAY = {}
+
+
+def _empty(tdev, dtype):
+    t = _NO_ARRAY.get((tdev, dtype))
+    if t is None:
+        t = _NO_ARRAY[(tdev, dtype)] = torch.empty(0, dtype=dtype, device=tdev)
+    return t
+
+
+def bin_splats(means, quats, scales, opacities, features, views: ViewBatch, *, exact: bool = False,
+               need_grad: bool = False, ex=None) -> Binning:
+    """Project, cull and bin surfels into 16 x 16 tiles of every view; records carry the features.
+
+    Unless `exact` or the camera configuration is new (then the key count is read right after
+    the scan, a host sync on CUDA), the key buffers have the remembered capacity and the count
+    is read by `resolve()`, to be called after queuing the consumers (the CPU backend takes the
+    same path, so that it is tested there). need_grad: allocate zeroed per-slot gradient
+    records. ex: (warp device, stream) from engine.kernels.launch.exec_of.
     """
-    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
-
-
-def bin_splats(means, quats, scales, opacities, views: ViewBatch) -> Binning:
-    """Project, cull and bin surfels into 16 x 16 tiles of every view; one host sync (the key count)."""
-    device = warp_device(means)
-    F = wp_float(means.dtype)
-    k = _project_kernels(F)
-    vec2, vec3, vec4, mat33, mat44, aux_t = k["types"]
-    V, N = views.num_views, means.shape[0]
+    device, stream = ex if ex is not None else exec_of(means)
+    k = _project_kernels(wp_float(means.dtype))
+    V, N, C = views.num_views, means.shape[0], features.shape[1]
     tdev, tdt = means.device, means.dtype
+    num_tiles = V * views.tiles_per_view
+    depth_base, depth_bits = views.depth_key()
+    end_bit = depth_bits + max(1, num_tiles.bit_length())
+    config = (str(tdev), views.ortho, V, views.width, views.height)
+    capacity = _KEY_CAPACITY.get(config)
+    padded = capacity is not None and not exact and V * N > 0
     counts = torch.empty(V * N, dtype=torch.int32, device=tdev)
-    offsets = torch.empty_like(counts)
-    geom = [wp_view(means, vec3), wp_view(quats, vec4), wp_view(scales, vec2), wp_view(opacities),
-            wp_view(views.w2c, mat44), wp_view(views.intr, vec4), int(views.ortho), views.near, views.far, views.width, views.height]
-    with on_torch_stream(device):
-        wp.launch(k["count"], dim=(V, N), inputs=[*geom, wp_view(counts)], device=device)
-        wp.utils.array_scan(wp.from_torch(counts), wp.from_torch(offsets), inclusive=True)
-    num_keys = int(offsets[-1].item()) if V * N > 0 else 0  # the one host sync: sizes the key buffers
-    keys = torch.empty(2 * max(num_keys, 1), dtype=torch.int64, device=tdev)
-    values = torch.empty(2 * max(num_keys, 1), dtype=torch.int32, device=tdev)
-    splat_P = torch.empty((num_keys, 3, 3), dtype=tdt, device=tdev)
-    splat_aux = torch.empty((num_keys, AUX), dtype=tdt, device=tdev)
-    splat_id = torch.empty(num_keys, dtype=torch.int32, device=tdev)
-    ranges = torch.zeros((V * views.tiles_per_view, 2), dtype=torch.int32, device=tdev)
-    if num_keys > 0:
-        with on_torch_stream(device):
-            wp.launch(k["emit"], dim=(V, N), inputs=[
-                *geom, views.tiles_x, views.tiles_per_view, wp_view(counts), wp_view(offsets), wp_view(keys),
-                wp_view(values),
-                wp_view(splat_P, mat33), wp_view(splat_aux, aux_t), wp_view(splat_id)], device=device)
-            end_bit = 32 + max(1, (V * views.tiles_per_view).bit_length())
-            wp.utils.radix_sort_pairs(wp.from_torch(keys), wp.from_torch(values), num_keys, 0, end_bit)
-            wp.launch(k["ranges"], dim=num_keys, inputs=[wp_view(keys), num_keys, wp_view(ranges)], device=device)
-    return Binning(counts, offsets, values[:num_keys], ranges, splat_P, splat_aux, splat_id)
-
-
-def project_splats_bwd(grad_P, quats, scales, views: ViewBatch, binning: Binning, grad_means, grad_quats, grad_scales):
-    """Accumulate dL/d(means, quats, scales) from dL/dP per splat slot (atomics: several views per surfel)."""
-    device = warp_device(quats)
-    k = _project_kernels(wp_float(quats.dtype))
-    vec2, vec3, vec4, mat33, mat44, aux_t = k["types"]
-    V, N = views.num_views, quats.shape[0]
-    if binning.num_keys == 0 or N == 0:
-        return
-    with on_torch_stream(device):
-        wp.launch(k["bwd"], dim=(V, N), inputs=[
-            wp_view(quats, vec4), wp_view(scales, vec2), wp_view(views.w2c, mat44), wp_view(binning.counts),
-            wp_view(binning.offsets), wp_view(grad_P, mat33), wp_view(grad_means, vec3), wp_view(grad_quats, vec4),
-            wp_view(grad_scales, vec2)], device=device)
+    ranges = torch.empty((num_tiles, 2), dtype=torch.int32, device=tdev)  # zeroed by the count kernel
+    if padded:
+        keys, values, keys_wp, values_wp = _sort_buffers(device, stream, capacity, tdev)
+    geom = [desc(means, 3), desc(quats, 4), desc(scales, 2), desc(opacities), desc(views.w2c, 16),
+            desc(views.intr, 4), int(views.ortho), views.near, views.far, views.width, views.height]
+    fill = capacity if padded else 0
+    k["count"](max(V * N, num_tiles, fill), [
+        *geom, V * N, desc(counts), desc2d(ranges), desc(keys if padded else _empty(tdev, torch.int64)), fill,
+        (1 << end_bit) - 1], device, stream)
+    offsets = torch.cumsum(counts, 0, dtype=torch.int32)
+    pending = None
+    if padded:
+        pending, num_keys = _read_count_async(offsets, device, stream), None
+    else:  # one host sync: sizes the buffers exactly
+        num_keys = int(offsets[-1].item()) if V * N > 0 else 0
+        capacity = num_keys
+        _KEY_CAPACITY[config] = _round_capacity(num_keys)
+    stride = REC + -(-C // 4)
+    rows = max(capacity, 1)
+    rec = torch.empty((rows * stride, 4), dtype=tdt, device=tdev)
+    rec_slot = torch.empty(rows, dtype=torch.int32, device=tdev)
+    gw = grad_width(C)
+    grad_slot = torch.empty((rows, gw), dtype=tdt, device=tdev) if need_grad else None
+    binning = Binning(counts, offsets, ranges, rec, stride, rec_slot, grad_slot, capacity, num_keys, _config=config,
+                      _pending=pending)
+    if capacity == 0:
+        return binning
+    if not padded:  # exact: the sort covers real keys only, no padding needed
+        keys, values, keys_wp, values_wp = _sort_buffers(device, stream, capacity, tdev)
+    slot_rec = torch.empty((rows * REC, 4), dtype=tdt, device=tdev)
+    slot_id = torch.empty(rows, dtype=torch.int32, device=tdev)
+    k["emit"]((V, N), [
+        *geom, views.tiles_x, views.tiles_per_view, depth_base, depth_bits, capacity, desc(counts), desc(offsets),
+        desc(keys), desc(values), desc(slot_rec, 4), desc(slot_id)], device, stream)
+    with wp.ScopedStream(stream, sync_enter=False):  # the sort runs on warp's current stream
+        wp.utils.radix_sort_pairs(keys_wp, values_wp, capacity, 0, end_bit)
+    gs = grad_slot if grad_slot is not None else _empty(tdev, tdt)
+    k["gather"](capacity, [
+        desc(keys), desc(values), capacity, depth_bits, num_tiles, desc(slot_rec, 4), desc(slot_id), desc(features),
+        C, stride, desc2d(ranges), desc(rec, 4), desc(rec_slot), desc(gs, 4), gw], device, stream)
+    return binning
 
 
 # ---------------------------------------------------------------------------------------------
