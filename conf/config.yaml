@@ -3,8 +3,13 @@
 defaults:
   - world: default
   - segmenter: synthetic
+  - recon: default
+  - post: default
+  - labels: default
   - model: tiny
   - assign: default
+  - data: default
+  - train: default
   - _self_
 
 data_root: ${oc.env:PMT_DATA_ROOT,data}  # relative to the working directory

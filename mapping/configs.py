@@ -25,8 +25,12 @@ GROUP_SCHEMAS: dict[str, str] = {
     "nuscenes": "mapping.data.nuscenes:NuScenesConfig",
     "maptr": "mapping.labels.export_maptr:MaptrExportConfig",
     "post": "mapping.labels.post:PostConfig",
+    "labels": "mapping.labels.pipeline:LabelsConfig",
     "model": "mapping.model.config:ModelConfig",
     "assign": "mapping.train.assign:AssignConfig",
+    "data": "mapping.train.config:DataConfig",
+    "train": "mapping.train.config:TrainConfig",
+    "recon": "engine.recon.config:ReconConfig",
 }
 
 

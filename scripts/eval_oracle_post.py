@@ -1,15 +1,15 @@
 """Upper bound of the pseudo-labels: post-processing of the synthetic world's TRUE BEV, scored by Chamfer AP.
 
     python scripts/eval_oracle_post.py                                  # default world, default post
-    python scripts/eval_oracle_post.py world=tiny +post=reference       # the reference's post-processing
-    python scripts/eval_oracle_post.py +post=default post.lane_dilate_px=25 +oracle.every=3 +oracle.split=val
+    python scripts/eval_oracle_post.py world=tiny post=reference       # the reference's post-processing
+    python scripts/eval_oracle_post.py post.lane_dilate_px=25 +oracle.every=3 +oracle.split=val
     python scripts/eval_oracle_post.py +oracle.out=results/oracle_default   # writes .json and .md there
 
 Per keyframe of the world (no simulation needed), the true road classes at the true
 pose go through mapping.labels.post.postprocess and are scored against the GT
 (mapping.labels.oracle): per-class AP on the full range and on the observed area, and
 the post-processing time per keyframe (OpenCV on `oracle.cv2_threads` threads, as
-label generation runs one keyframe per worker). Without `+post=...` the defaults
+label generation runs one keyframe per worker). Without `post=...` the defaults
 (conf/post/default.yaml) are used. Output: <out>.json and <out>.md, by default in
 Hydra's run directory; the table is printed.
 """

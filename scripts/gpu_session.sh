@@ -5,7 +5,7 @@
 #   bash scripts/gpu_session.sh extras    (with .gpu_extras/ = extras bundle + setup.sh)
 # Logs and JSON go to $OUT (default ./gpu_out); a short table is printed last.
 set -uo pipefail
-phase=${1:?usage: gpu_session.sh kernels|extras}
+phase=${1:?usage: gpu_session.sh kernels|extras|recon|train}
 OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
@@ -21,6 +21,15 @@ case $phase in
     run bench_surfel python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
     run bench_sim python scripts/bench_sim.py --device cuda --out "$OUT/bench_sim.json"
     run bench_soft_raster python scripts/bench_soft_raster.py --device cuda
+    ;;
+  recon)  # warp bundle: surfel kernels re-measured, then the reconstruction at reference scale
+    source .gpu/setup.sh
+    run bench_surfel python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
+    run bench_recon python scripts/bench_recon.py --device cuda --out "$OUT/bench_recon.json"
+    ;;
+  train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
+    source .gpu_extras/setup.sh
+    run bench_train python scripts/bench_train.py --preset r50 --device cuda --batch 2 --amp --out "$OUT/bench_train.json"
     ;;
   extras)
     source .gpu_extras/setup.sh

@@ -102,7 +102,7 @@ def test_oracle_label_is_postprocessed_true_bev(tiny):
 def test_entry_script_writes_json_and_markdown(tmp_path):
     out = tmp_path / "ref"
     cmd = [
-        sys.executable, "scripts/eval_oracle_post.py", "world=tiny", "+post=reference", f"+oracle.out={out}",
+        sys.executable, "scripts/eval_oracle_post.py", "world=tiny", "post=reference", f"+oracle.out={out}",
         f"hydra.run.dir={tmp_path / 'run'}",
     ]  # fmt: skip
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)

@@ -91,6 +91,19 @@ def _grid_neighbours(cell: np.ndarray, width: int) -> np.ndarray:
     return out
 
 
+def nearest_pose_plane_z(ego_to_world: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((M,) z, (M,) index of the nearest pose) at world xy (M, 2): height of the nearest (xy) pose's
+    ground plane, the plane through the ego origin normal to the ego z axis (the surfels' initial z)."""
+    poses = np.asarray(ego_to_world, dtype=np.float64)
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    _, nearest = cKDTree(poses[:, :2, 3]).query(xy, k=1)
+    pose = poses[nearest]
+    normal = pose[:, :3, 2]
+    d = xy - pose[:, :2, 3]
+    z = pose[:, 2, 3] - (normal[:, 0] * d[:, 0] + normal[:, 1] * d[:, 1]) / np.maximum(normal[:, 2], 1e-3)
+    return z, nearest
+
+
 def build_surfel_grid(ego_to_world: np.ndarray, spacing: float = 0.05, radius: float = 7.0) -> SurfelGrid:
     """Surfel meshgrid along one or several trajectories.
 
@@ -106,14 +119,9 @@ def build_surfel_grid(ego_to_world: np.ndarray, spacing: float = 0.05, radius: f
     size = np.ceil((xy.max(0) + radius - origin) / spacing).astype(np.int64) + 2
     cells = _kept_cells(xy, origin, spacing, radius, size)
     centres = origin + (cells + 0.5) * spacing
-    _, nearest = cKDTree(xy).query(centres, k=1)
-    pose = poses[nearest]
-    # z on the nearest pose's ground plane (its xy-plane through the ego origin)
-    normal = pose[:, :3, 2]
-    d = centres - pose[:, :2, 3]
-    z = pose[:, 2, 3] - (normal[:, 0] * d[:, 0] + normal[:, 1] * d[:, 1]) / np.maximum(normal[:, 2], 1e-3)
+    z, nearest = nearest_pose_plane_z(poses, centres)
     means = np.concatenate([centres, z[:, None]], axis=1).astype(np.float32)
-    quats = _rotation_to_quat_wxyz(pose[:, :3, :3]).astype(np.float32)
+    quats = _rotation_to_quat_wxyz(poses[nearest, :3, :3]).astype(np.float32)
     return SurfelGrid(origin, float(spacing), cells.astype(np.int32), means, quats, _grid_neighbours(cells, int(size[0])))
 
 

@@ -1,0 +1,211 @@
+"""Optimisation of a surfel field against camera images, segmentations and (optionally) LiDAR.
+
+One step = one image (batch of 1, as the reference): cull the surfels to the view's
+ground box, render colour + class probabilities + depth in one pass, and minimise
+
+    rgb_weight * L1(exp(a) I + b, image) + semantic_weight * NLL(composited probs, seg)
+    + smooth_weight * sum (z_nb - z)^2 (4-neighbours) + lidar_weight * sum (z - z_lidar)^2
+
+over the loss mask (rendered depth in (depth_min, depth_max), segmentation not MASK,
+opened; alpha above loss_min_alpha), with colour and probabilities divided by alpha when
+coverage_normalised (see ReconConfig). Adam (eps 1e-15) with a learning rate per parameter group; the z rate decays
+log-linearly from lr_z_init * extent to lr_z_final * extent over all steps (3DGS's
+schedule without delay), extent = 1.1 x the largest camera distance from their mean.
+Epochs visit every view once in an order drawn from (seed, epoch), so a run is a pure
+function of its inputs and config: on CPU it is bitwise deterministic, and a run resumed
+from a checkpoint (written atomically every checkpoint_every steps) equals one that was
+never interrupted.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from engine.kernels.surfel_raster import render_surfels
+from engine.recon import losses as L
+from engine.recon.config import ReconConfig
+from engine.recon.field import SurfelGrid, build_surfel_grid
+from engine.recon.model import Exposure, SurfelModel, camera_extent
+from engine.recon.views import ReconViews, cull_view, lidar_targets
+
+LOSS_NAMES = ("total", "rgb", "semantic", "smooth", "lidar")
+EMA = 0.9  # running-loss decay of the progress bar
+MIN_EXTENT = 1.0  # metres: a parked car's views still move z
+
+
+class Reconstruction:
+    """Model, exposure, views, optimiser and step counter of one reconstruction."""
+
+    def __init__(self, model: SurfelModel, views: ReconViews, cfg: ReconConfig,
+                 lidar_z: np.ndarray | None = None, lidar_has: np.ndarray | None = None):
+        if not isinstance(cfg, ReconConfig):
+            raise TypeError(f"cfg must be a ReconConfig, got {type(cfg).__name__}")
+        dev = model.z.device
+        if views.device != dev:
+            raise ValueError(f"views are on {views.device}, the model on {dev}")
+        self.model, self.views, self.cfg = model, views, cfg
+        self.exposure = Exposure(views.num_exposures, device=dev)
+        n = model.num_surfels
+        if (lidar_z is None) != (lidar_has is None):
+            raise ValueError("lidar_z and lidar_has come together")
+        if lidar_z is not None and (np.shape(lidar_z) != (n,) or np.shape(lidar_has) != (n,)):
+            raise ValueError(f"lidar_z / lidar_has must be ({n},), got {np.shape(lidar_z)} / {np.shape(lidar_has)}")
+        self.use_lidar = cfg.lidar_weight > 0 and lidar_z is not None and bool(np.any(lidar_has))
+        if self.use_lidar:
+            self.lidar_z = torch.as_tensor(lidar_z, dtype=torch.float32, device=dev)
+            self.lidar_has = torch.as_tensor(lidar_has, dtype=torch.float32, device=dev)
+        self.extent = max(camera_extent(views.cam_centres), MIN_EXTENT)
+        self.total_steps = cfg.epochs * views.num_views
+        self.step_index = 0
+        self.ema = torch.zeros(len(LOSS_NAMES), dtype=torch.float32, device=dev)
+        m = model
+        groups = [("class", m.class_logits, cfg.lr_class), ("rgb", m.rgb_logits, cfg.lr_rgb),
+                  ("opacity", m.opacity_logits, cfg.lr_opacity), ("scale", m.log_scales, cfg.lr_scale),
+                  ("rotation", m.quats, cfg.lr_rotation), ("z", m.z, self.z_lr(0)),
+                  ("exposure_a", self.exposure.a, cfg.lr_exposure), ("exposure_b", self.exposure.b, cfg.lr_exposure)]
+        # fused: one elementwise kernel per group (CPU and CUDA), several times faster than the per-tensor loop
+        self.optimizer = torch.optim.Adam([{"params": [p], "lr": lr, "name": name} for name, p, lr in groups],
+                                          eps=cfg.adam_eps, fused=True)
+
+    def z_lr(self, step: int) -> float:
+        c = self.cfg
+        if c.lr_z_init == 0:
+            return 0.0
+        t = min(max(step / max(self.total_steps, 1), 0.0), 1.0)
+        return self.extent * math.exp((1 - t) * math.log(c.lr_z_init) + t * math.log(c.lr_z_final))
+
+    def order(self, epoch: int) -> list[int]:
+        """The views of an epoch in the order it visits them (a function of seed and epoch only)."""
+        if getattr(self, "_order", (None,))[0] != epoch:
+            g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + epoch)
+            self._order = (epoch, torch.randperm(self.views.num_views, generator=g).tolist())
+        return self._order[1]
+
+    def view_losses(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(total loss, (5,) detached [total, rgb, semantic, smooth, lidar]) of view i."""
+        c, m, v = self.cfg, self.model, self.views
+        idx = cull_view(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width)
+        out = render_surfels(*m.render_inputs(idx), v.camera(i, c.near, c.far))
+        feat, depth, alpha = out.features[0], out.depth[0], out.alpha[0]
+        seg = v.segs[i].long()
+        mask = L.loss_mask(depth, seg, c.depth_min, c.depth_max, c.open_px) * (alpha.detach() > c.loss_min_alpha)
+        if c.coverage_normalised:
+            feat = feat / alpha.clamp_min(L.LOG_EPS)[..., None]
+        image = v.images[i].to(feat.dtype) / 255.0
+        rgb = L.masked_l1(self.exposure(v.exposure[i], feat[..., :3]), image, mask)
+        sem = L.semantic_nll(feat[..., 3:], seg, mask)
+        smooth = L.z_smoothness(m.z, m.neighbours, idx)
+        lidar = L.z_lidar(m.z, self.lidar_z, self.lidar_has, idx) if self.use_lidar else smooth.new_zeros(())
+        total = c.rgb_weight * rgb + c.semantic_weight * sem + c.smooth_weight * smooth + c.lidar_weight * lidar
+        return total, torch.stack([total, rgb, sem, smooth, lidar]).detach()
+
+    def step(self, i: int) -> torch.Tensor:
+        """One Adam step on view i; returns the (5,) detached losses (no host sync beyond culling/binning)."""
+        for g in self.optimizer.param_groups:
+            if g["name"] == "z":
+                g["lr"] = self.z_lr(self.step_index)
+        total, parts = self.view_losses(i)
+        total.backward()
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.ema = parts if self.step_index == 0 else EMA * self.ema + (1 - EMA) * parts
+        self.step_index += 1
+        return parts
+
+    def state_dict(self) -> dict:
+        return {"step": self.step_index, "model": self.model.state_dict(), "exposure": self.exposure.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "ema": self.ema, "config": self.cfg.optimisation_dict(),
+                "num_surfels": self.model.num_surfels, "num_views": self.views.num_views}
+
+    def load_state_dict(self, state: dict, where: str = "checkpoint") -> None:
+        for key, mine in (("config", self.cfg.optimisation_dict()), ("num_surfels", self.model.num_surfels),
+                          ("num_views", self.views.num_views)):
+            if state.get(key) != mine:
+                raise ValueError(f"{where}: {key} does not match this reconstruction (stored {state.get(key)!r}, "
+                                 f"expected {mine!r})")
+        self.model.load_state_dict(state["model"])
+        self.exposure.load_state_dict(state["exposure"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.ema = state["ema"].to(self.model.z.device)
+        self.step_index = int(state["step"])
+
+
+def make_reconstruction(ego_to_world: np.ndarray, views: ReconViews, cfg: ReconConfig,
+                        lidar_points: np.ndarray | None = None, num_classes: int = 6,
+                        grid: SurfelGrid | None = None) -> Reconstruction:
+    """Meshgrid along the poses (P, 4, 4) of every trip, model on the views' device, LiDAR targets.
+
+    lidar_points: (Q, 3) world-frame road returns, or None (no LiDAR term). grid: the
+    meshgrid when already built from these poses with cfg.spacing / cfg.radius.
+    """
+    grid = build_surfel_grid(ego_to_world, cfg.spacing, cfg.radius) if grid is None else grid
+    if not np.isclose(grid.spacing, cfg.spacing):
+        raise ValueError(f"grid spacing {grid.spacing} differs from recon.spacing {cfg.spacing}")
+    model = SurfelModel(grid, num_classes, opacity_init=cfg.opacity_init, scale_init=cfg.scale_init,
+                        device=views.device)
+    if lidar_points is None or cfg.lidar_weight == 0:
+        return Reconstruction(model, views, cfg)
+    z, has = lidar_targets(grid.means[:, :2], lidar_points, cfg.lidar_max_distance)
+    return Reconstruction(model, views, cfg, z, has)
+
+
+def save_checkpoint(path: str | os.PathLike, recon: Reconstruction) -> None:
+    """torch.save to a temporary file beside path, then rename: a crash never leaves half a checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        torch.save(recon.state_dict(), tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_checkpoint(path: str | os.PathLike, recon: Reconstruction) -> None:
+    try:
+        state = torch.load(path, map_location=recon.model.z.device, weights_only=True)
+    except Exception as e:  # torch raises several types for a corrupt or foreign file
+        raise ValueError(f"{path}: not a readable reconstruction checkpoint ({e})") from e
+    recon.load_state_dict(state, where=str(path))
+
+
+def optimise(recon: Reconstruction, checkpoint: str | os.PathLike | None = None, *, stop_after: int | None = None,
+             progress: bool = True, desc: str = "recon") -> dict:
+    """Run (or resume, from `checkpoint` when it exists) the optimisation to its last step.
+
+    stop_after: end after this many steps of this call (an interruption, for tests and
+    time-boxed jobs), checkpointing first. Returns {steps, seconds, it_per_s, losses}.
+    """
+    from tqdm import tqdm  # only the loop needs it; the GPU bundle's benchmark drives Reconstruction.step
+
+    if checkpoint is not None and Path(checkpoint).is_file():
+        load_checkpoint(checkpoint, recon)
+    cfg, views = recon.cfg, recon.views
+    start = recon.step_index
+    bar = tqdm(total=recon.total_steps, initial=start, desc=desc, unit="it", disable=not progress, leave=False)
+    t0, done = time.perf_counter(), 0
+    try:
+        while recon.step_index < recon.total_steps and (stop_after is None or done < stop_after):
+            epoch, k = divmod(recon.step_index, views.num_views)
+            recon.step(recon.order(epoch)[k])
+            done += 1
+            bar.update(1)
+            if recon.step_index % cfg.log_every == 0:
+                bar.set_postfix({n: f"{x:.4g}" for n, x in zip(LOSS_NAMES, recon.ema.tolist())}, refresh=False)
+            if checkpoint is not None and recon.step_index % cfg.checkpoint_every == 0:
+                save_checkpoint(checkpoint, recon)
+    finally:
+        bar.close()
+    if views.device.type == "cuda":
+        torch.cuda.synchronize(views.device)
+    seconds = time.perf_counter() - t0
+    if checkpoint is not None and done:
+        save_checkpoint(checkpoint, recon)
+    return {"steps": done, "seconds": seconds, "it_per_s": done / seconds if seconds > 0 else 0.0,
+            "losses": dict(zip(LOSS_NAMES, recon.ema.tolist()))}

@@ -1,0 +1,120 @@
+"""Training views of a reconstruction and the per-view surfel culling box.
+
+A view is one camera image with its road-class segmentation, pinhole intrinsics, pose
+and exposure group. Everything is preloaded onto the reconstruction device as uint8 so
+a step reads no file and copies nothing from the host.
+
+Frames: cam_to_world maps the OpenCV camera frame (x right, y down, z forward) into the
+reconstruction's world frame (z up, metres; keep it local: float32 loses millimetres
+kilometres from the origin). The culling box of a view lies on the ground plane: its
+forward axis is the optical axis projected on xy, from cull_behind behind the camera
+centre to cull_ahead ahead of it, cull_width wide.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from engine.kernels.surfel_cameras import PerspectiveCameras
+
+
+@dataclass(frozen=True)
+class ReconViews:
+    """V images of one size (tensors on one device)."""
+
+    images: torch.Tensor  # (V, H, W, 3) uint8 RGB
+    segs: torch.Tensor  # (V, H, W) uint8 road classes (0 = MASK)
+    intrinsics: torch.Tensor  # (V, 3, 3) float32 K in pixels
+    world_to_cam: torch.Tensor  # (V, 4, 4) float32
+    exposure: tuple[int, ...]  # (V,) exposure group of each view
+    cam_xy: torch.Tensor  # (V, 2) float32 camera centre on the ground plane
+    cam_forward: torch.Tensor  # (V, 2) float32 unit optical axis projected on xy
+    cam_centres: np.ndarray  # (V, 3) float64, for the scene extent
+    num_exposures: int
+
+    @property
+    def num_views(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.images.shape[1])
+
+    @property
+    def width(self) -> int:
+        return int(self.images.shape[2])
+
+    @property
+    def device(self) -> torch.device:
+        return self.images.device
+
+    def camera(self, i: int, near: float, far: float) -> PerspectiveCameras:
+        return PerspectiveCameras(self.intrinsics[i : i + 1], self.world_to_cam[i : i + 1], self.width, self.height,
+                                  near, far)
+
+
+def make_views(images: np.ndarray, segs: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray,
+               exposure: np.ndarray, device: str | torch.device = "cpu", num_exposures: int | None = None) -> ReconViews:
+    """ReconViews from numpy arrays (validated; ValueError names the argument)."""
+    images, segs = np.asarray(images), np.asarray(segs)
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8 or len(images) == 0:
+        raise ValueError(f"images must be (V>0, H, W, 3) uint8, got {images.shape} {images.dtype}")
+    v, h, w = images.shape[:3]
+    if segs.shape != (v, h, w) or segs.dtype != np.uint8:
+        raise ValueError(f"segs must be {(v, h, w)} uint8 to match images, got {segs.shape} {segs.dtype}")
+    k = np.asarray(intrinsics, dtype=np.float64)
+    c2w = np.asarray(cam_to_world, dtype=np.float64)
+    if k.shape != (v, 3, 3):
+        raise ValueError(f"intrinsics must be ({v}, 3, 3), got {k.shape}")
+    if c2w.shape != (v, 4, 4) or not np.all(np.isfinite(c2w)):
+        raise ValueError(f"cam_to_world must be finite ({v}, 4, 4), got {c2w.shape}")
+    exposure = np.asarray(exposure)
+    if exposure.shape != (v,) or not np.issubdtype(exposure.dtype, np.integer) or (exposure < 0).any():
+        raise ValueError(f"exposure must be ({v},) non-negative ints, got {exposure.shape} {exposure.dtype}")
+    num_exposures = int(exposure.max()) + 1 if num_exposures is None else int(num_exposures)
+    if exposure.max() >= num_exposures:
+        raise ValueError(f"exposure ids must be < num_exposures={num_exposures}, got max {exposure.max()}")
+    fwd = c2w[:, :2, 2]
+    norm = np.linalg.norm(fwd, axis=1)
+    if (norm < 1e-6).any():
+        raise ValueError(f"cam_to_world: views {np.nonzero(norm < 1e-6)[0].tolist()} look straight up or down")
+    f32 = dict(dtype=torch.float32, device=device)
+    return ReconViews(
+        images=torch.as_tensor(images).to(device), segs=torch.as_tensor(segs).to(device),
+        intrinsics=torch.as_tensor(k, **f32), world_to_cam=torch.as_tensor(np.linalg.inv(c2w), **f32),
+        exposure=tuple(int(e) for e in exposure), cam_xy=torch.as_tensor(c2w[:, :2, 3], **f32),
+        cam_forward=torch.as_tensor(fwd / norm[:, None], **f32), cam_centres=c2w[:, :3, 3].copy(),
+        num_exposures=num_exposures,
+    )
+
+
+def cull_view(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind: float, width: float) -> torch.Tensor:
+    """(M,) int64 indices of the surfels (xy (N, 2)) inside view i's ground box. One host sync (nonzero)."""
+    rel = xy - views.cam_xy[i]
+    f = views.cam_forward[i]
+    along = rel @ f
+    across = rel[:, 1] * f[0] - rel[:, 0] * f[1]
+    keep = (along > -behind) & (along < ahead) & (across.abs() < 0.5 * width)
+    return torch.nonzero(keep).squeeze(1)
+
+
+def lidar_targets(surfel_xy: np.ndarray, points: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """z of the nearest (xy) road LiDAR point for every surfel: ((N,) float32 z, (N,) bool has a point within max_distance).
+
+    points: (P, 3) world-frame road returns (all frames of all trips of the reconstruction).
+    """
+    xy = np.asarray(surfel_xy, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"points must be (P, 3) world xyz, got {pts.shape}")
+    if len(pts) == 0:
+        return np.zeros(len(xy), np.float32), np.zeros(len(xy), bool)
+    dist, nearest = cKDTree(pts[:, :2]).query(xy, k=1, distance_upper_bound=max_distance)
+    found = np.isfinite(dist)
+    z = np.zeros(len(xy), np.float32)
+    z[found] = pts[nearest[found], 2]
+    return z, found

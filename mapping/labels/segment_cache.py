@@ -1,0 +1,77 @@
+"""Road-class segmentations of every trip image, cached on disk per segmenter config.
+
+Each image goes through the segmenter (mapping.semantics.segmenters; the synthetic
+stand-in also sees the stored true labels and depth, and the trip's night flag) and the
+remap to road classes (mapping.semantics.taxonomy.remap_to_road) with the movable-object
+mask grown by movable_dilation_px at reference_width (scaled to the image width) and the
+bottom rear_mask_fraction of the rear cameras masked (ego body).
+
+Layout::
+
+    <data_root>/segmentations/<world folder>/<kind>-<hash>/<location>/<trip>/<CAM>/<frame>.png
+
+uint8 road classes (mapping.conventions.RoadClass); <hash> covers the segmenter config
+and the remap parameters. A trip folder is built under a temporary name and renamed
+when complete, so an interrupted run resumes at the first missing trip.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from engine.recon.config import ReconConfig
+from mapping.data.io import atomic_directory, config_hash, read_depth, read_image, write_image
+from mapping.data.records import Trip
+from mapping.data.store import WorldStore
+from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest, make_segmenter
+from mapping.semantics.taxonomy import remap_to_road
+
+SEG_CACHE_VERSION = 1
+
+
+def _remap_key(cfg: ReconConfig) -> dict:
+    return {"movable_dilation_px": cfg.movable_dilation_px, "reference_width": cfg.reference_width,
+            "rear_mask_fraction": cfg.rear_mask_fraction, "rear_cameras": list(cfg.rear_cameras)}
+
+
+def segmentation_root(store: WorldStore, seg_cfg: SegmenterConfig, recon_cfg: ReconConfig, data_root) -> Path:
+    key = {"version": SEG_CACHE_VERSION, "segmenter": dataclasses.asdict(seg_cfg), "remap": _remap_key(recon_cfg)}
+    return Path(data_root) / "segmentations" / store.root.name / f"{seg_cfg.kind}-{config_hash(key)}"
+
+
+def remap_params(cfg: ReconConfig, camera: str, width: int) -> tuple[int, float]:
+    """(movable dilation in pixels at this width, masked bottom fraction) for one camera."""
+    dilation = int(round(cfg.movable_dilation_px * width / cfg.reference_width))
+    return dilation, cfg.rear_mask_fraction if camera in cfg.rear_cameras else 0.0
+
+
+def segment_image(store: WorldStore, trip: Trip, frame, camera, segmenter, cfg: ReconConfig) -> np.ndarray:
+    """(H, W) uint8 road classes of one stored image."""
+    name = camera.name
+    rgb = read_image(store.path(frame.images[name]), rgb=True)
+    label = read_image(store.path(frame.labels[name]), rgb=False) if name in frame.labels else None
+    depth = read_depth(store.path(frame.depths[name])) if name in frame.depths else None
+    request = SegmentRequest(rgb, f"{frame.token}/{name}", label, depth, night=trip.time_of_day == "night")
+    dilation, bottom = remap_params(cfg, name, rgb.shape[1])
+    return remap_to_road(segmenter.segment(request), dilation, bottom)
+
+
+def segment_trip(store: WorldStore, trip: Trip, seg_cfg: SegmenterConfig, recon_cfg: ReconConfig, data_root) -> Path:
+    """The trip's cached segmentation folder, computed first if missing."""
+    final = segmentation_root(store, seg_cfg, recon_cfg, data_root) / trip.location / trip.token
+    if final.is_dir():
+        return final
+    segmenter = make_segmenter(seg_cfg)
+    with atomic_directory(final) as tmp:
+        for frame in trip.frames:
+            for cam in trip.cameras:
+                write_image(tmp / cam.name / f"{frame.token}.png", segment_image(store, trip, frame, cam, segmenter,
+                                                                                 recon_cfg))
+    return final
+
+
+def read_segmentation(trip_dir: Path, frame_token: str, camera: str) -> np.ndarray:
+    return read_image(Path(trip_dir) / camera / f"{frame_token}.png", rgb=False)

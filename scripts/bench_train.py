@@ -1,0 +1,203 @@
+"""Training step time of the online map model, plain one-to-one vs mask-aware, with a breakdown.
+
+Synthetic batch: 6 level cameras evenly spread in yaw at the input size (img_aug identity),
+random pixels, G random target elements per sample (polylines of 20 points, a few closed
+ped crossings), a BEV mask observing a random half-plane for the mask-aware mode, random
+PV / depth targets. Each mode runs the Trainer's step (forward under autocast on CUDA with
+--amp, assignment per decoder layer and sample, losses, backward, clipping, AdamW) after
+warm-up; medians per phase (synchronised), and the ratio of every mode to `plain`,
+measured in the same process.
+
+    python scripts/bench_train.py --preset r50 --device cuda --batch 4 --amp   # GPU numbers
+    python scripts/bench_train.py --preset tiny --device cpu --height 56 --width 200
+Modes: plain (Hungarian, MapTRv2 losses), plain_dice (+ rendered Dice cost 10 and loss 15),
+mask_aware (CP-SAT hybrid assignment + masked Dice / BEV / focal exclusion).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+
+from mapping.configs import register_configs, to_dataclass
+from mapping.conventions import MASK_SPLIT_SHAPE, normalize_points
+from mapping.geometry import resample_polyline
+from mapping.model import MapModel, ModelConfig
+from mapping.train.assign import AssignConfig
+from mapping.train.config import LossConfig, TrainConfig
+from mapping.train.costs import CostConfig
+from mapping.train.dataset import Batch
+from mapping.train.losses import MapCriterion
+from mapping.train.matching import make_assigner
+from mapping.train.trainer import build_optimizer
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+MODES = {
+    "plain": (AssignConfig(mask_aware=False, cost=CostConfig(dice_weight=0.0)), LossConfig()),
+    "plain_dice": (AssignConfig(mask_aware=False), LossConfig(dice_weight=15.0)),
+    "mask_aware": (
+        AssignConfig(mask_aware=True),
+        LossConfig(dice_weight=15.0, dir_mode="self", dir_weight=0.002, bev_masked=True, cls_exclude_masked=True),
+    ),
+}
+
+
+def load_preset(name: str, overrides: list[str]) -> ModelConfig:
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(None, overrides=[f"+model={name}", *overrides])
+    return to_dataclass(cfg.model, ModelConfig)
+
+
+def _rig(n: int, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    h, w = hw
+    k = np.array([[0.8 * w, 0.0, w / 2], [0.0, 0.8 * w, h / 2], [0.0, 0.0, 1.0]])
+    mats = []
+    for i in range(n):
+        yaw = 2 * math.pi * i / n
+        c, s = math.cos(yaw), math.sin(yaw)
+        t = np.eye(4)
+        t[:3, :3] = [[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]]
+        t[:3, 3] = [c, s, 1.6]
+        mats.append(t)
+    return np.stack([k] * n), np.stack(mats)
+
+
+def _elements(rng: np.random.Generator, g: int, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    classes = rng.choice([0, 0, 2, 2, 1], size=g)
+    pts = []
+    for c in classes:
+        if c == 1:
+            x, y = rng.uniform(-25, 25), rng.uniform(-12, 12)
+            ring = np.array([[x, y - 4], [x + 3, y - 4], [x + 3, y + 4], [x, y + 4]])
+            pts.append(resample_polyline(ring, num_points, closed=True))
+        else:
+            a, b = rng.uniform([-30, -15], [30, 15]), rng.uniform([-30, -15], [30, 15])
+            mid = (a + b) / 2 + rng.normal(0, 2, 2)
+            pts.append(resample_polyline(np.stack([a, mid, b]), num_points))
+    return classes, normalize_points(np.stack(pts)).astype(np.float32)
+
+
+def make_batch(model: MapModel, b: int, n: int, hw: tuple[int, int], g: int, rng: np.random.Generator) -> Batch:
+    k, c2e = _rig(n, hw)
+    fh, fw = model.feature_shape(hw)
+    d = model.depth_bins.num_bins
+    hb, wb = model.bev_grid.shape
+    classes, points = zip(*[_elements(rng, g, model.cfg.decoder.num_points) for _ in range(b)])
+    mask = np.zeros((b, *MASK_SPLIT_SHAPE), bool)
+    rows, cols = np.meshgrid(np.arange(MASK_SPLIT_SHAPE[0]), np.arange(MASK_SPLIT_SHAPE[1]), indexing="ij")
+    for i in range(b):  # a random half-plane through the centre: about half the range observed
+        a = rng.uniform(0, 2 * np.pi)
+        mask[i] = (rows - MASK_SPLIT_SHAPE[0] / 2) * np.cos(a) + (cols - MASK_SPLIT_SHAPE[1] / 2) * np.sin(a) > 0
+    t = torch.from_numpy
+    return Batch(
+        tokens=tuple(f"s{i}" for i in range(b)),
+        images=torch.rand(b, n, 3, *hw),
+        intrinsics=t(k).float().expand(b, -1, -1, -1).contiguous(),
+        cam_to_ego=t(c2e).float().expand(b, -1, -1, -1).contiguous(),
+        img_aug=torch.eye(3).expand(b, n, 3, 3).contiguous(),
+        label_classes=t(np.stack(classes)).long(),
+        label_points=t(np.stack(points)),
+        bev_seg=(torch.rand(b, 3, hb, wb) < 0.05).float(),
+        bev_seg_valid=torch.ones(b, hb, wb, dtype=torch.bool),
+        bev_mask=t(mask),
+        pv_seg=(torch.rand(b, n, 3, fh, fw) < 0.1).float(),
+        pv_valid=torch.ones(b, n, fh, fw, dtype=torch.bool),
+        depth=torch.randint(-1, d, (b, n, fh, fw)),
+        coverage=t(mask.mean((1, 2))).float(),
+    )
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_mode(model, batch, assign_cfg, loss_cfg, device, amp: bool, warmup: int, iters: int) -> dict[str, float]:
+    assigner, criterion = make_assigner(assign_cfg), MapCriterion(loss_cfg)
+    opt = build_optimizer(model, TrainConfig())
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    phases: dict[str, list[float]] = {k: [] for k in ("forward", "assign", "loss", "backward_step", "total")}
+    for it in range(warmup + iters):
+        _sync(device)
+        t0 = time.perf_counter()
+        with torch.autocast("cuda", dtype=torch.float16, enabled=amp):
+            out = model(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
+        _sync(device)
+        t1 = time.perf_counter()
+        matchings = assigner(out, batch)
+        t2 = time.perf_counter()
+        losses = criterion(out, batch, matchings)
+        _sync(device)
+        t3 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(losses.total).backward()
+        scaler.unscale_(opt)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
+        scaler.step(opt)
+        scaler.update()
+        _sync(device)
+        t4 = time.perf_counter()
+        if it >= warmup:
+            for k, v in zip(phases, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+                phases[k].append(v)
+    return {k: statistics.median(v) for k, v in phases.items()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="r50")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--height", type=int, default=450)
+    p.add_argument("--width", type=int, default=800)
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--cameras", type=int, default=6)
+    p.add_argument("--labels", type=int, default=15, help="target elements per sample")
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    p.add_argument("--amp", action="store_true", help="fp16 autocast (CUDA only)")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--iters", type=int, default=10)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. model.decoder.layers=3")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.device == "auto":
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(args.device)
+    amp = args.amp and device.type == "cuda"
+    torch.manual_seed(0)
+    model = MapModel(load_preset(args.preset, args.overrides)).to(device).train()
+    rng = np.random.default_rng(0)
+    batch = make_batch(model, args.batch, args.cameras, (args.height, args.width), args.labels, rng).to(device)
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = f"{platform.processor() or 'cpu'} ({torch.get_num_threads()} threads)"
+    print(f"{args.preset} train step, batch {args.batch} x {args.cameras} cams {args.height}x{args.width}, "
+          f"{args.labels} labels/sample, amp {amp}, device {name}")  # fmt: skip
+    results = {}
+    for mode in args.modes:
+        assign_cfg, loss_cfg = MODES[mode]
+        results[mode] = time_mode(model, batch, assign_cfg, loss_cfg, device, amp, args.warmup, args.iters)
+    base = results.get("plain", next(iter(results.values())))["total"]
+    for mode, r in results.items():
+        parts = "  ".join(f"{k} {v * 1e3:7.1f} ms" for k, v in r.items())
+        print(f"{mode:>11}: {parts}  ratio {r['total'] / base:.2f}x")
+    if args.out:
+        record = {"device": name, "args": vars(args) | {"out": str(args.out)}, "median_s": results}
+        args.out.write_text(json.dumps(record, indent=1))
+
+
+if __name__ == "__main__":
+    main()

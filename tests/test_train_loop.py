@@ -1,0 +1,111 @@
+"""The trainer on a tiny store-format world: schedule, optimiser groups, overfitting, resume, report."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from mapping.configs import register_configs, to_dataclass
+from mapping.model.config import ModelConfig
+from mapping.train.assign import AssignConfig
+from mapping.train.config import AugmentConfig, DataConfig, LossConfig, TrainConfig
+from mapping.train.costs import CostConfig
+from mapping.train.dataset import collate
+from mapping.train.run import build_trainer
+from mapping.train.trainer import build_optimizer, lr_factor
+from tests._train_fixtures import write_tiny_world
+from tests.test_model import CONF
+
+PLAIN = AssignConfig(mask_aware=False, cost=CostConfig(dice_weight=0.0))
+NO_AUG = DataConfig(augment=AugmentConfig(enabled=False))
+
+
+@pytest.fixture(scope="module")
+def tiny_model() -> ModelConfig:
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        # dropout off: the overfit check should see optimisation, not dropout noise
+        cfg = compose(None, overrides=["+model=tiny", "model.decoder.dropout=0.0", "model.decoder.layers=2"])
+    return to_dataclass(cfg.model, ModelConfig)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return write_tiny_world(tmp_path_factory.mktemp("world"))
+
+
+def _trainer(world, model_cfg, **train):
+    cfg = TrainConfig(**{"batch_size": 2, "warmup_iters": 2, "lr": 2e-3, **train})
+    return build_trainer(world, NO_AUG, cfg, model_cfg, PLAIN, device="cpu", seed=1)
+
+
+def test_lr_schedule_values():
+    cfg = TrainConfig(warmup_iters=10, warmup_ratio=0.25, min_lr_ratio=0.01)
+    assert lr_factor(0, 100, cfg) == pytest.approx(0.25)  # cosine(0) = 1, warm-up starts at the ratio
+    assert lr_factor(5, 100, cfg) == pytest.approx((0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * 0.05))) * 0.625)
+    assert lr_factor(50, 100, cfg) == pytest.approx(0.01 + 0.99 * 0.5)
+    assert lr_factor(100, 100, cfg) == pytest.approx(0.01) and lr_factor(150, 100, cfg) == pytest.approx(0.01)
+
+
+def test_optimizer_groups(tiny_model):
+    from mapping.model.model import MapModel
+
+    model = MapModel(tiny_model)
+    opt = build_optimizer(model, TrainConfig(lr=1e-3, backbone_lr_mult=0.1, weight_decay=0.02))
+    heads, backbone = opt.param_groups
+    assert backbone["name"] == "backbone" and backbone["lr"] == pytest.approx(1e-4) and heads["lr"] == pytest.approx(1e-3)
+    ids = [id(p) for g in opt.param_groups for p in g["params"]]
+    assert len(ids) == len(set(ids)) == len(list(model.parameters()))
+    assert {id(p) for p in backbone["params"]} == {id(p) for p in model.backbone.parameters()}
+    assert all(g["weight_decay"] == 0.02 for g in opt.param_groups)
+
+
+def test_overfits_a_fixed_batch(world, tiny_model):
+    trainer = _trainer(world, tiny_model, warmup_iters=0, grad_clip=10.0)
+    batch = collate([trainer.train_set[0], trainer.train_set[1]])
+    first = trainer.train_step(batch).terms
+    for _ in range(25):
+        last = trainer.train_step(batch).terms
+    assert float(last["loss"]) < 0.6 * float(first["loss"]), (first["loss"], last["loss"])
+    for name in ("cls", "pts", "bev_seg", "depth"):
+        assert float(last[name]) < float(first[name]), name
+    assert trainer.state.step == 26
+
+
+def _params(trainer) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in trainer.model.state_dict().items()}
+
+
+def test_resume_reproduces_the_uninterrupted_run(world, tiny_model, tmp_path):
+    straight = _trainer(world, tiny_model, epochs=2, log_dir=str(tmp_path / "a"), resume=False)
+    report = straight.fit()
+    assert report.steps == 4 and report.epochs == 2  # 4 samples, batch 2
+    # stop after 1 step (mid-epoch) and after 3 (mid second epoch), resuming each time from last.pt
+    for stop in (1, 3, 0):
+        run = _trainer(world, tiny_model, epochs=2, log_dir=str(tmp_path / "b"), max_steps=stop)
+        run.fit()
+    assert run.state.step == 4 and run.state.epoch == 2
+    a, b = _params(straight), _params(run)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    torch.testing.assert_close(run.optimizer.param_groups[0]["lr"], straight.optimizer.param_groups[0]["lr"])
+    assert [h["step"] for h in run.state.history] == [2, 4]
+
+
+def test_fit_evaluates_logs_and_reports(world, tiny_model, tmp_path):
+    loss = LossConfig(dir_mode="self", dir_weight=0.002)
+    trainer = _trainer(world, tiny_model, epochs=2, eval_every=1, log_dir=str(tmp_path / "run"), loss=loss)
+    report = trainer.fit()
+    assert [e["epoch"] for e in report.evals] == [1, 2]
+    assert report.val_samples == 2 and report.train_samples == 4
+    full = report.evals[-1]["results"][0]
+    assert full["mode"] == "full" and full["num_samples"] == 2 and 0.0 <= full["mAP"] <= 1.0
+    saved = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert saved["steps"] == 4 and "dir" in saved["losses"] and saved["evals"][0]["markdown"].startswith("| mode")
+    assert "Validation AP" in (tmp_path / "run" / "report.md").read_text()
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["epoch_1.pt", "epoch_2.pt", "last.pt"]
+    assert any((tmp_path / "run" / "tb").iterdir())
