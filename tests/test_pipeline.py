@@ -68,3 +68,24 @@ def test_store_is_scored_against_gt(setup):
 def test_shard_config_validated():
     with pytest.raises(ValueError, match="labels.shard"):
         LabelsConfig(shard=2, num_shards=2)
+
+
+def test_joblib_multirun_over_shards(tmp_path):
+    """The documented parallel path: a Hydra multirun over labels.shard with the joblib launcher."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "scripts/make_pseudolabels.py", "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+           "world=tiny", "recon=tiny", "labels.num_shards=2", "labels.shard=0,1", f"data_root={tmp_path}",
+           f"hydra.sweep.dir={tmp_path / 'multirun'}"]  # fmt: skip
+    run = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    stores = list((tmp_path / "labels").glob("*/single_trip-*/index.json"))
+    assert len(stores) == 1
+    labels = LabelStore.open(stores[0].parent)
+    from mapping.data.store import WorldStore
+
+    (world,) = list((tmp_path / "worlds").iterdir())
+    assert set(labels.tokens) == {s.token for s in WorldStore.open(world).samples()}  # both jobs' groups
+    assert "label store" in run.stdout  # the job that finished the store scored it
