@@ -3,6 +3,7 @@
     python scripts/reconstruct.py recon=cpu                       # single-trip, default world, CPU preset
     python scripts/reconstruct.py recon=cpu recon.multi_trip=true # multi-trip groups
     python scripts/reconstruct.py world=tiny recon=tiny           # any option or override of `world`, `recon`, `segmenter`
+    python scripts/reconstruct.py recon=cpu +world_dir=data/worlds/default-24bd57488b55   # an existing world folder
 
 Finished groups are reused; an interrupted group resumes from its checkpoint. On a
 synthetic world the renders are scored against the known truth and the summary is
@@ -21,8 +22,9 @@ from omegaconf import DictConfig
 from engine.recon.config import ReconConfig
 from mapping.configs import register_configs, to_dataclass
 from mapping.conventions import BevGrid
-from mapping.data.simulate import resolve_device, simulate_world
 from mapping.data.io import atomic_write_json
+from mapping.data.simulate import resolve_device, simulate_world
+from mapping.data.store import WorldStore
 from mapping.data.synthetic import WorldConfig, build_location
 from mapping.eval.recon import crop, score_results, true_bev
 from mapping.labels.reconstruct import recon_root, reconstruct_world
@@ -37,7 +39,8 @@ def _figure(store, res, scene, path) -> None:
     frame = next(f for f in store.trip(res.index["location"], entry["trip"]).frames if f.token == token)
     g = res.index["grid"]
     pad = g["pad_px"]
-    truth, z_true = true_bev(scene, frame.ego_to_world_true, BevGrid(tuple(g["x_range"]), tuple(g["y_range"]), g["resolution"]))
+    grid = BevGrid(tuple(g["x_range"]), tuple(g["y_range"]), g["resolution"])
+    truth, z_true = true_bev(scene, frame.ego_to_world_true, grid)
     bev = {k: crop(v, pad) for k, v in res.bev(token).items()}
     plot_bev_panels([(res.index["group"], bev)], truth, z_true, path, title=f"keyframe {token}")
 
@@ -49,13 +52,18 @@ def main(cfg: DictConfig) -> None:
     device = resolve_device(cfg.device)
     if device == "cpu":
         torch.set_num_threads(int(cfg.get("threads", 1)))
-    store = simulate_world(world, cfg.data_root, device=device)
+    # +world_dir=PATH: an existing world folder (pinned, or made by another adapter) instead of simulating one
+    if cfg.get("world_dir"):
+        store = WorldStore.open(cfg.world_dir)
+    else:
+        store = simulate_world(world, cfg.data_root, device=device)
     true_poses = bool(cfg.get("true_poses", False))
     results = reconstruct_world(store, rc, seg, cfg.data_root, device, true_poses=true_poses)
     root = recon_root(store, rc, seg, cfg.data_root)
     print(f"{len(results)} groups under {root}")
     if "config" not in store.meta:  # not a synthetic world: nothing to score against
         return
+    world = to_dataclass(store.meta["config"], WorldConfig)  # the config that made this world
     scenes = {}
 
     def scene(name):

@@ -78,12 +78,15 @@ def synth_road(seed: int = 0, frames: int = 6) -> SynthRoad:
     for p in poses:
         for ci, yaw in enumerate(YAWS):
             c2w = p @ cam_to_ego(yaw)
-            out = render_surfels(*truth, PerspectiveCameras.from_cam_to_world(K[None], c2w[None], W, H, near=0.1, far=60.0))
+            cam = PerspectiveCameras.from_cam_to_world(K[None], c2w[None], W, H, near=0.1, far=60.0)
+            out = render_surfels(*truth, cam)
             images.append((out.features[0, ..., :3].clamp(0, 1).numpy() * 255).round().astype(np.uint8))
-            segs.append(np.where(out.alpha[0].numpy() > 0.5, out.features[0, ..., 3:].argmax(-1).numpy(), 0).astype(np.uint8))
+            cls = out.features[0, ..., 3:].argmax(-1).numpy()
+            segs.append(np.where(out.alpha[0].numpy() > 0.5, cls, 0).astype(np.uint8))
             c2ws.append(c2w)
             exposure.append(ci)
-    views = make_views(np.stack(images), np.stack(segs), np.tile(K, (len(images), 1, 1)), np.stack(c2ws), np.array(exposure))
+    ks = np.tile(K, (len(images), 1, 1))
+    views = make_views(np.stack(images), np.stack(segs), ks, np.stack(c2ws), np.array(exposure))
     return SynthRoad(ground, poses, views)
 
 

@@ -111,6 +111,20 @@ def test_cull_view_keeps_the_ground_box_ahead(road):
     assert cull_view(xy, v, 1, ahead=25.0, behind=1.0, width=40.0).tolist() == [0, 1]
 
 
+def test_static_cull_equals_exact(road):
+    """The sync-free padded culling (CUDA's default) renders and steps like the exact one."""
+    exact = make_reconstruction(road.poses, road.views, CFG, static_cull=False)
+    static = make_reconstruction(road.poses, road.views, CFG, static_cull=True)
+    assert exact.cull_capacity is None and static.cull_capacity % 1024 == 0
+    counts = [len(cull_view(exact.model.xy, road.views, i, CFG.cull_ahead, CFG.cull_behind, CFG.cull_width))
+              for i in range(road.views.num_views)]
+    assert max(counts) <= static.cull_capacity < max(counts) + 1024
+    for i in (0, 5, 11):  # padding only adds exact zeros: identical on CPU
+        assert torch.equal(static.step(i), exact.step(i))
+    for k, v in _params(exact).items():
+        assert torch.equal(_params(static)[k], v), k
+
+
 def test_z_schedule_log_linear(road):
     r = make_reconstruction(road.poses, road.views, CFG)
     assert r.z_lr(0) == pytest.approx(r.extent * CFG.lr_z_init)

@@ -1,7 +1,8 @@
 # Fast preset for the default world on a CPU: 10 cm surfels (4x fewer), the culling box
-# cut to 25 m ahead (the loss mask ends at 20 m of depth, so farther surfels get no
-# gradient), and a 6x larger z rate since a default-world trip has 198 images where
-# the reference sees ~2800 (a surfel is in view for ~80 steps instead of ~500).
+# cut to 25 m ahead (the render's far plane is at 20 m of depth, so the renders are
+# unchanged; only fewer surfels are projected), and a 6x larger z rate since a
+# default-world trip has 198 images where the reference sees ~2800 (a surfel is in
+# view for ~80 steps instead of ~500).
 defaults:
   - recon_schema
   - _self_

@@ -23,8 +23,11 @@ class ReconConfig:
     cull_ahead: float = 50.0  # along the camera's ground-projected optical axis
     cull_behind: float = 1.0  # behind the camera centre (wide lenses see the ground beside them)
     cull_width: float = 40.0  # across, centred on the axis
-    near: float = 0.1  # render near / far planes, metres of camera z
-    far: float = 60.0
+    # render near / far planes (metres of camera z; surfels with centre depth outside are not rasterised):
+    # the reference's (1, 20) m, the loss mask's range, so the far ground (many tiny surfels per pixel at
+    # the horizon, no loss there) costs nothing
+    near: float = 1.0
+    far: float = 20.0
     # loss mask: rendered depth in (depth_min, depth_max), segmentation not MASK, opened by open_px
     depth_min: float = 1.0
     depth_max: float = 20.0
@@ -91,7 +94,8 @@ class ReconConfig:
         if not self.depth_max > self.depth_min:
             raise ValueError(f"recon.depth_max: must be > recon.depth_min ({self.depth_min}), got {self.depth_max}")
         if self.lr_z_init > 0 and not self.lr_z_final > 0:
-            raise ValueError(f"recon.lr_z_final: must be > 0 when lr_z_init > 0 (log-linear decay), got {self.lr_z_final}")
+            raise ValueError(f"recon.lr_z_final: must be > 0 when lr_z_init > 0 (log-linear decay), "
+                             f"got {self.lr_z_final}")
         if not self.rear_mask_fraction < 1.0:
             raise ValueError(f"recon.rear_mask_fraction: must be < 1, got {self.rear_mask_fraction}")
         if not self.loss_min_alpha < 1.0:

@@ -122,7 +122,8 @@ def build_surfel_grid(ego_to_world: np.ndarray, spacing: float = 0.05, radius: f
     z, nearest = nearest_pose_plane_z(poses, centres)
     means = np.concatenate([centres, z[:, None]], axis=1).astype(np.float32)
     quats = _rotation_to_quat_wxyz(poses[nearest, :3, :3]).astype(np.float32)
-    return SurfelGrid(origin, float(spacing), cells.astype(np.int32), means, quats, _grid_neighbours(cells, int(size[0])))
+    neighbours = _grid_neighbours(cells, int(size[0]))
+    return SurfelGrid(origin, float(spacing), cells.astype(np.int32), means, quats, neighbours)
 
 
 def group_trips(

@@ -56,16 +56,18 @@ def semantic_nll(probs: torch.Tensor, seg: torch.Tensor, mask: torch.Tensor) -> 
     return nll.sum() / mask.sum().clamp_min(1.0)
 
 
-def z_smoothness(z: torch.Tensor, neighbours: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """sum over surfels idx of the mean over their existing 4-neighbours of (z_nb - z)^2."""
+def z_smoothness(z: torch.Tensor, neighbours: torch.Tensor, idx: torch.Tensor,
+                 valid: torch.Tensor | None = None) -> torch.Tensor:
+    """sum over surfels idx (where valid) of the mean over their existing 4-neighbours of (z_nb - z)^2."""
     nb = neighbours[idx]
     has = nb >= 0
     diff = z[nb.clamp_min(0)] - z[idx][:, None]
     per = (diff.square() * has).sum(1) / has.sum(1).clamp_min(1)
-    return per.sum()
+    return (per if valid is None else per * valid).sum()
 
 
-def z_lidar(z: torch.Tensor, target: torch.Tensor, has_target: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """sum over surfels idx with a LiDAR target of (z - target)^2."""
+def z_lidar(z: torch.Tensor, target: torch.Tensor, has_target: torch.Tensor, idx: torch.Tensor,
+            valid: torch.Tensor | None = None) -> torch.Tensor:
+    """sum over surfels idx (where valid) with a LiDAR target of (z - target)^2."""
     d = (z[idx] - target[idx]).square() * has_target[idx]
-    return d.sum()
+    return (d if valid is None else d * valid).sum()

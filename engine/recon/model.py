@@ -63,16 +63,20 @@ class SurfelModel(nn.Module):
         z = self.z if idx is None else self.z[idx]
         return torch.cat([xy, z[:, None]], dim=1)
 
-    def render_inputs(self, idx: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+    def render_inputs(self, idx: torch.Tensor | None = None,
+                      valid: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         """(means, quats, scales, opacities, features) for engine.kernels.render_surfels.
 
         features (M, 3 + K) = sigmoid colour, then softmax class probabilities, so one
-        render composites both.
+        render composites both. valid (M,) bool: entries that are False get opacity 0
+        (padding; the renderer culls them).
         """
         pick = (lambda t: t) if idx is None else (lambda t: t[idx])
         feats = torch.cat([torch.sigmoid(pick(self.rgb_logits)), torch.softmax(pick(self.class_logits), dim=1)], dim=1)
-        return (self.means(idx), pick(self.quats), torch.exp(pick(self.log_scales)),
-                torch.sigmoid(pick(self.opacity_logits)), feats)
+        opacities = torch.sigmoid(pick(self.opacity_logits))
+        if valid is not None:
+            opacities = opacities * valid
+        return self.means(idx), pick(self.quats), torch.exp(pick(self.log_scales)), opacities, feats
 
 
 class Exposure(nn.Module):

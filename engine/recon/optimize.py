@@ -32,7 +32,7 @@ from engine.recon import losses as L
 from engine.recon.config import ReconConfig
 from engine.recon.field import SurfelGrid, build_surfel_grid
 from engine.recon.model import Exposure, SurfelModel, camera_extent
-from engine.recon.views import ReconViews, cull_view, lidar_targets
+from engine.recon.views import ReconViews, box_capacity, cull_view, cull_view_static, lidar_targets
 
 LOSS_NAMES = ("total", "rgb", "semantic", "smooth", "lidar")
 EMA = 0.9  # running-loss decay of the progress bar
@@ -43,7 +43,10 @@ class Reconstruction:
     """Model, exposure, views, optimiser and step counter of one reconstruction."""
 
     def __init__(self, model: SurfelModel, views: ReconViews, cfg: ReconConfig,
-                 lidar_z: np.ndarray | None = None, lidar_has: np.ndarray | None = None):
+                 lidar_z: np.ndarray | None = None, lidar_has: np.ndarray | None = None,
+                 static_cull: bool | None = None):
+        """static_cull: cull into a fixed-size, padded index list (no host sync per step, so the host
+        can queue steps ahead of the GPU); default on CUDA. The renders are the same either way."""
         if not isinstance(cfg, ReconConfig):
             raise TypeError(f"cfg must be a ReconConfig, got {type(cfg).__name__}")
         dev = model.z.device
@@ -61,9 +64,13 @@ class Reconstruction:
             self.lidar_z = torch.as_tensor(lidar_z, dtype=torch.float32, device=dev)
             self.lidar_has = torch.as_tensor(lidar_has, dtype=torch.float32, device=dev)
         self.extent = max(camera_extent(views.cam_centres), MIN_EXTENT)
+        static = dev.type == "cuda" if static_cull is None else static_cull
+        self.cull_capacity = box_capacity(model.xy, views, cfg.cull_ahead, cfg.cull_behind, cfg.cull_width) \
+            if static else None
         self.total_steps = cfg.epochs * views.num_views
         self.step_index = 0
         self.ema = torch.zeros(len(LOSS_NAMES), dtype=torch.float32, device=dev)
+        self._order: tuple[int | None, list[int]] = (None, [])  # (epoch, its view order), computed on demand
         m = model
         groups = [("class", m.class_logits, cfg.lr_class), ("rgb", m.rgb_logits, cfg.lr_rgb),
                   ("opacity", m.opacity_logits, cfg.lr_opacity), ("scale", m.log_scales, cfg.lr_scale),
@@ -82,7 +89,7 @@ class Reconstruction:
 
     def order(self, epoch: int) -> list[int]:
         """The views of an epoch in the order it visits them (a function of seed and epoch only)."""
-        if getattr(self, "_order", (None,))[0] != epoch:
+        if self._order[0] != epoch:
             g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + epoch)
             self._order = (epoch, torch.randperm(self.views.num_views, generator=g).tolist())
         return self._order[1]
@@ -90,8 +97,11 @@ class Reconstruction:
     def view_losses(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(total loss, (5,) detached [total, rgb, semantic, smooth, lidar]) of view i."""
         c, m, v = self.cfg, self.model, self.views
-        idx = cull_view(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width)
-        out = render_surfels(*m.render_inputs(idx), v.camera(i, c.near, c.far))
+        if self.cull_capacity is None:
+            idx, valid = cull_view(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width), None
+        else:
+            idx, valid = cull_view_static(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width, self.cull_capacity)
+        out = render_surfels(*m.render_inputs(idx, valid), v.camera(i, c.near, c.far))
         feat, depth, alpha = out.features[0], out.depth[0], out.alpha[0]
         seg = v.segs[i].long()
         mask = L.loss_mask(depth, seg, c.depth_min, c.depth_max, c.open_px) * (alpha.detach() > c.loss_min_alpha)
@@ -100,13 +110,13 @@ class Reconstruction:
         image = v.images[i].to(feat.dtype) / 255.0
         rgb = L.masked_l1(self.exposure(v.exposure[i], feat[..., :3]), image, mask)
         sem = L.semantic_nll(feat[..., 3:], seg, mask)
-        smooth = L.z_smoothness(m.z, m.neighbours, idx)
-        lidar = L.z_lidar(m.z, self.lidar_z, self.lidar_has, idx) if self.use_lidar else smooth.new_zeros(())
+        smooth = L.z_smoothness(m.z, m.neighbours, idx, valid)
+        lidar = L.z_lidar(m.z, self.lidar_z, self.lidar_has, idx, valid) if self.use_lidar else smooth.new_zeros(())
         total = c.rgb_weight * rgb + c.semantic_weight * sem + c.smooth_weight * smooth + c.lidar_weight * lidar
         return total, torch.stack([total, rgb, sem, smooth, lidar]).detach()
 
     def step(self, i: int) -> torch.Tensor:
-        """One Adam step on view i; returns the (5,) detached losses (no host sync beyond culling/binning)."""
+        """One Adam step on view i; returns the (5,) detached losses (with static culling: no host sync)."""
         for g in self.optimizer.param_groups:
             if g["name"] == "z":
                 g["lr"] = self.z_lr(self.step_index)
@@ -138,7 +148,7 @@ class Reconstruction:
 
 def make_reconstruction(ego_to_world: np.ndarray, views: ReconViews, cfg: ReconConfig,
                         lidar_points: np.ndarray | None = None, num_classes: int = 6,
-                        grid: SurfelGrid | None = None) -> Reconstruction:
+                        grid: SurfelGrid | None = None, static_cull: bool | None = None) -> Reconstruction:
     """Meshgrid along the poses (P, 4, 4) of every trip, model on the views' device, LiDAR targets.
 
     lidar_points: (Q, 3) world-frame road returns, or None (no LiDAR term). grid: the
@@ -150,9 +160,9 @@ def make_reconstruction(ego_to_world: np.ndarray, views: ReconViews, cfg: ReconC
     model = SurfelModel(grid, num_classes, opacity_init=cfg.opacity_init, scale_init=cfg.scale_init,
                         device=views.device)
     if lidar_points is None or cfg.lidar_weight == 0:
-        return Reconstruction(model, views, cfg)
+        return Reconstruction(model, views, cfg, static_cull=static_cull)
     z, has = lidar_targets(grid.means[:, :2], lidar_points, cfg.lidar_max_distance)
-    return Reconstruction(model, views, cfg, z, has)
+    return Reconstruction(model, views, cfg, z, has, static_cull=static_cull)
 
 
 def save_checkpoint(path: str | os.PathLike, recon: Reconstruction) -> None:

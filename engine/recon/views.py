@@ -58,7 +58,8 @@ class ReconViews:
 
 
 def make_views(images: np.ndarray, segs: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray,
-               exposure: np.ndarray, device: str | torch.device = "cpu", num_exposures: int | None = None) -> ReconViews:
+               exposure: np.ndarray, device: str | torch.device = "cpu",
+               num_exposures: int | None = None) -> ReconViews:
     """ReconViews from numpy arrays (validated; ValueError names the argument)."""
     images, segs = np.asarray(images), np.asarray(segs)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8 or len(images) == 0:
@@ -92,18 +93,42 @@ def make_views(images: np.ndarray, segs: np.ndarray, intrinsics: np.ndarray, cam
     )
 
 
-def cull_view(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind: float, width: float) -> torch.Tensor:
-    """(M,) int64 indices of the surfels (xy (N, 2)) inside view i's ground box. One host sync (nonzero)."""
+def _box(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind: float, width: float) -> torch.Tensor:
     rel = xy - views.cam_xy[i]
     f = views.cam_forward[i]
     along = rel @ f
     across = rel[:, 1] * f[0] - rel[:, 0] * f[1]
-    keep = (along > -behind) & (along < ahead) & (across.abs() < 0.5 * width)
-    return torch.nonzero(keep).squeeze(1)
+    return (along > -behind) & (along < ahead) & (across.abs() < 0.5 * width)
+
+
+def cull_view(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind: float, width: float) -> torch.Tensor:
+    """(M,) int64 indices of the surfels (xy (N, 2)) inside view i's ground box. One host sync (nonzero)."""
+    return torch.nonzero(_box(xy, views, i, ahead, behind, width)).squeeze(1)
+
+
+def cull_view_static(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind: float, width: float,
+                     capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """cull_view without the host sync: ((capacity,) int64 indices, (capacity,) bool valid).
+
+    The first entries are cull_view's indices in the same order; the rest are padding
+    (index 0, valid False). capacity must be at least the box's surfel count
+    (box_capacity), else surfels are silently dropped.
+    """
+    idx = torch.nonzero_static(_box(xy, views, i, ahead, behind, width), size=capacity, fill_value=-1).squeeze(1)
+    valid = idx >= 0
+    return idx.clamp_min(0), valid
+
+
+def box_capacity(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float, width: float,
+                 multiple: int = 1024) -> int:
+    """The largest ground-box surfel count over all views (xy is fixed), rounded up to `multiple`."""
+    most = max(int(_box(xy, views, i, ahead, behind, width).sum()) for i in range(views.num_views))
+    return max(multiple, -(-most // multiple) * multiple)
 
 
 def lidar_targets(surfel_xy: np.ndarray, points: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
-    """z of the nearest (xy) road LiDAR point for every surfel: ((N,) float32 z, (N,) bool has a point within max_distance).
+    """z of the nearest (xy) road LiDAR point of every surfel: ((N,) float32 z, (N,) bool: a point lies
+    within max_distance).
 
     points: (P, 3) world-frame road returns (all frames of all trips of the reconstruction).
     """

@@ -45,7 +45,8 @@ class ReconScores:
 
     def add(self, classes: np.ndarray, observed: np.ndarray, truth: np.ndarray, z_err: np.ndarray | None = None,
             z_err_init: np.ndarray | None = None) -> None:
-        """One keyframe over the unpadded range: predicted classes, observed mask, true classes, z errors of observed cells."""
+        """One keyframe over the unpadded range: predicted classes, observed mask, true classes, and the
+        z errors of the observed cells (current surface and initial surface)."""
         if not classes.shape == observed.shape == truth.shape:
             raise ValueError(f"classes {classes.shape}, observed {observed.shape}, truth {truth.shape} must match")
         p, t = classes[observed], truth[observed]
@@ -83,7 +84,8 @@ class ReconScores:
         out = {"iou": iou, "chance_iou": chance,
                "miou": float(np.mean([iou[n] for n in present])) if present else float("nan"),
                "chance_miou": float(np.mean([chance[n] for n in present])) if present else float("nan"),
-               "pixel_accuracy": self.correct / obs, "coverage_mean": float(np.mean(self.coverage)) if self.coverage else 0.0,
+               "pixel_accuracy": self.correct / obs,
+               "coverage_mean": float(np.mean(self.coverage)) if self.coverage else 0.0,
                "observed_fraction": self.observed / max(self.pixels, 1), "keyframes": len(self.coverage)}
         for name, errs in (("z", self.z_err), ("z_init", self.z_err_init)):
             e = np.concatenate(errs) if errs else np.zeros(0)
@@ -139,7 +141,8 @@ def score_group(store: WorldStore, result: GroupResult, location, scores: ReconS
 
 
 def score_results(store: WorldStore, results: list[GroupResult], build_location) -> dict:
-    """Scores of finished groups, per group and pooled per split: {"groups": {name: summary}, "splits": {split: summary}}.
+    """Scores of finished groups, per group and pooled per split:
+    {"groups": {name: summary + stats + trips}, "splits": {split: summary}}.
 
     build_location: location name -> its LocationScene (built once per location here).
     """

@@ -40,7 +40,9 @@ from engine.recon.field import group_trips
 from engine.recon.optimize import make_reconstruction, optimise
 from engine.recon.views import ReconViews, make_views
 from mapping.conventions import NUM_ROAD_CLASSES, PSEUDO_LABEL_PAD_PX, BevGrid, pseudo_label_grid
-from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json, config_hash, read_array, read_image, read_json
+from mapping.data.io import (
+    DataError, atomic_write_bytes, atomic_write_json, config_hash, read_array, read_image, read_json,
+)  # fmt: skip
 from mapping.data.records import Trip
 from mapping.data.store import WorldStore
 from mapping.data.synthetic.gt import planar_pose
@@ -130,7 +132,8 @@ def load_lidar(store: WorldStore, trips: list[Trip], origin: np.ndarray) -> np.n
                 continue
             scan = read_array(store.path(frame.lidar), ndim=2)
             if scan.shape[1] <= LIDAR_GROUND_COLUMN:
-                raise DataError(f"{store.path(frame.lidar)}: expected (P, 5) x y z intensity is_ground, got {scan.shape}")
+                raise DataError(f"{store.path(frame.lidar)}: expected (P, 5) x y z intensity is_ground, "
+                                f"got {scan.shape}")
             ground = scan[scan[:, LIDAR_GROUND_COLUMN] > 0.5, :3].astype(np.float64)
             pose = _local(frame.ego_to_world, origin)
             pts.append(ground @ pose[:3, :3].T + pose[:3, 3])
