@@ -22,7 +22,10 @@ from mapping.data.synthetic import (
     world_bev_labels,
 )  # fmt: skip
 from mapping.data.synthetic.config import RoadsConfig, TripsConfig
+from mapping.data.synthetic.location import build_world, stream
+from mapping.data.synthetic.markings import layout_markings
 from mapping.data.synthetic.meshes import BUS, CAR, TRUCK
+from mapping.data.synthetic.roads import MIN_FREE_LENGTH, build_network
 from mapping.data.synthetic.trips import draw_alignment, ego_boxes, plan_trip
 from mapping.semantics.taxonomy import FINE_TO_ROAD_LUT, fine_id
 
@@ -122,6 +125,30 @@ def test_invalid_config_message_and_direct_construction():
         WorldConfig(rig=dataclasses.replace(WorldConfig().rig, cameras=(cams[0], cams[0])))
     with pytest.raises(ValueError, match=r"^index must be in"):
         build_location(WorldConfig(), 7)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_large_world_road_networks_fit(seed):
+    """The large preset's road layout (the part that can reject a config) builds for every location."""
+    cfg = dataclasses.replace(_world("large"), seed=seed)
+    for i in range(cfg.locations.count):
+        net = build_network(cfg, stream(cfg, i, "roads"))
+        inner = [r for r in net.roads if -1 not in r.nodes]
+        assert len(inner) == 7 and len(net.junctions) == 6  # a 3 x 2 grid: 7 roads between junctions
+        assert min(r.length - sum(r.mouth) for r in inner) >= MIN_FREE_LENGTH
+        assert max(r.lanes for r in net.roads) <= 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(5))
+def test_large_world_builds(seed):
+    """Every location of the large preset builds completely and plans its trips (no rendering)."""
+    cfg = dataclasses.replace(_world("large"), seed=seed)
+    world = build_world(cfg)
+    assert [loc.split for loc in world] == ["train"] * 6 + ["val"] * 2
+    for loc in world:
+        assert len(loc.map_world.of_class(MapClass.BOUNDARY)) > 0
+        assert len(plan_trips(cfg, loc)) == cfg.trips.per_location
 
 
 # ------------------------------------------------------------------ determinism
@@ -272,6 +299,22 @@ def test_arrows_and_text_are_road_paint_not_map(default_world):
     for e in loc.map_world.elements:
         iy, ix = _pixels(g, _samples(e.points, 0.1))
         assert not non_map[iy, ix].any()
+
+
+def test_turn_arrows_keep_clear_of_dividers_and_curbs():
+    """Every location's arrows stay inside their lane (network and paint only, no ground raster)."""
+    cfg = _world("default")
+    count = 0
+    for i in range(cfg.locations.count):
+        net = build_network(cfg, stream(cfg, i, "roads"))
+        marks = layout_markings(cfg, net, stream(cfg, i, "markings"))
+        lines = shapely.union_all([shapely.LineString(d) for d in marks.dividers] + [net.surface.boundary])
+        for p in marks.paint:
+            if p.label in range(39, 45):
+                # half the widest paint (0.1 m) plus 3 label texels: the paints never touch
+                assert shapely.Polygon(p.outline).distance(lines) > 0.25, f"location {i}: arrow on a lane edge"
+                count += 1
+    assert count >= 10
 
 
 def test_non_map_markings_are_not_in_the_map(tiny_world):
@@ -469,17 +512,18 @@ def test_rig_is_nuscenes_like(tiny):
     cams = make_rig(_world("default"))
     assert [c.name for c in cams] == ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
     front = cams[0]
-    assert (front.width, front.height) == (400, 112)
+    assert (front.width, front.height) == (256, 64)
     r = front.cam_to_ego[:3, :3]
     np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
     assert np.isclose(np.linalg.det(r), 1.0)
     np.testing.assert_allclose(r[:, 2], [1, 0, 0], atol=1e-12)  # optical axis forward
     np.testing.assert_allclose(r[:, 1], [0, 0, -1], atol=1e-12)  # image down = ego down
-    # a far point straight ahead at camera height lands on the principal point, near the top of the crop
+    # a far point straight ahead at camera height lands on the principal point, 0.546 of the uncropped
+    # 144 rows down, less the 80 cropped rows: just above the crop (the default keeps only ground rows)
     p_ego = np.array([1000.0, front.cam_to_ego[1, 3], front.cam_to_ego[2, 3], 1.0])
     p_cam = np.linalg.inv(front.cam_to_ego) @ p_ego
     uv = front.intrinsics @ p_cam[:3] / p_cam[2]
-    np.testing.assert_allclose(uv[:2], [200.0, (0.546 - 0.5) * 224.0], atol=1e-6)
+    np.testing.assert_allclose(uv[:2], [128.0, 0.546 * 144.0 - 80.0], atol=1e-6)
     back = cams[3]
     np.testing.assert_allclose(back.cam_to_ego[:3, 2], [-1, 0, 0], atol=1e-12)
     assert back.intrinsics[0, 0] < front.intrinsics[0, 0]  # the rear camera is wider

@@ -26,7 +26,7 @@ from mapping.data.synthetic import (
 )  # fmt: skip
 from mapping.data.synthetic.rig import LidarRig
 
-SIM_VERSION = 1
+SIM_VERSION = 2  # 2: turn arrows kept inside their lane (their heads reached the lane lines)
 LIDAR_DIR = "LIDAR"
 
 

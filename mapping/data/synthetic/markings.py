@@ -39,6 +39,7 @@ ARROWS = {
 ARROW_OTHER = fine_id("marking--discrete--arrow--other")
 STOP_GAP = 1.0  # between the zebra and the stop line
 ARROW_LENGTH = 5.0  # road arrows are elongated so they read in perspective
+ARROW_CLEARANCE = 0.35  # m from an arrow to its lane's edge: half the widest paint (0.1) and a gap
 TEXT_LENGTH = 2.4
 
 
@@ -176,8 +177,8 @@ def _arrow_outline(kind: frozenset) -> Polygon:
     parts = [shapely.box(0.0, -shaft_w, 2.6, shaft_w)] if "straight" not in kind else [straight]
     for side, sign in (("left", 1.0), ("right", -1.0)):
         if side in kind:
-            bend = shapely.LineString([(2.2, 0.0), (3.2, sign * 0.7)]).buffer(shaft_w, cap_style="flat")
-            head = Polygon([(3.0, sign * 0.45), (3.9, sign * 1.45), (3.7, sign * 0.2)])
+            bend = shapely.LineString([(2.2, 0.0), (3.2, sign * 0.55)]).buffer(shaft_w, cap_style="flat")
+            head = Polygon([(3.0, sign * 0.35), (3.9, sign * 1.13), (3.7, sign * 0.16)])
             parts += [shapely.box(0.0, -shaft_w, 2.4, shaft_w), bend, head]
     return shapely.union_all(parts).simplify(0.01)
 
@@ -205,6 +206,8 @@ def _approach_marks(road: Road, rng, cfg: WorldConfig, e: tuple[float, float], t
             if kind and rng.random() < mk.arrow_prob:
                 poly = _arrow_outline(kind)
                 local = np.asarray(poly.exterior.coords)[:-1]
+                # narrow lanes: squeeze the arrow sideways so it keeps clear of the lane lines and curb
+                local[:, 1] *= min(1.0, (0.5 * road.lane_width - ARROW_CLEARANCE) / np.abs(local[:, 1]).max())
                 tip_s = road.length - gap if end == 1 else gap
                 s = tip_s - direction * (ARROW_LENGTH - local[:, 0])
                 outline = road.curve.to_world(s, t + direction * local[:, 1])
