@@ -156,6 +156,36 @@ def test_resume_after_interruption(tmp_path, monkeypatch):
     assert len(WorldStore.open(root).trips()) == 2
 
 
+def _simulate_counting(cfg: WorldConfig, data_root: str, log: str) -> str:
+    """Child process: simulate, appending each rendered trip's token to `log`."""
+    import mapping.data.simulate as sim
+
+    real = sim._render_trip
+
+    def counted(out, cfg_, loc, plan, *args):
+        with open(log, "a") as f:
+            f.write(plan.token + "\n")
+        return real(out, cfg_, loc, plan, *args)
+
+    sim._render_trip = counted
+    return str(simulate_world(cfg, data_root, device="cpu", progress=False).root)
+
+
+def test_concurrent_processes_render_a_world_once(tmp_path):
+    """Two processes asking for the same world (torchrun ranks): one renders, the other waits and reuses."""
+    import multiprocessing as mp
+
+    cfg = _world("world.trips.per_location=1")
+    logs = [str(tmp_path / f"rendered{i}.txt") for i in range(2)]
+    with mp.get_context("spawn").Pool(2) as pool:
+        roots = pool.starmap(_simulate_counting, [(cfg, str(tmp_path / "data"), log) for log in logs])
+    assert roots[0] == roots[1]
+    rendered = [t for log in logs if os.path.exists(log) for t in Path(log).read_text().split()]
+    store = WorldStore.open(Path(roots[0]))
+    assert sorted(rendered) == sorted(t.token for t in store.trips())  # each trip rendered by one process
+    assert not list((tmp_path / "data" / "worlds").glob("*.partial"))
+
+
 def test_invalid_config_names_the_field():
     with pytest.raises(ValueError, match="world.roads.lane_width"):
         _world("world.roads.lane_width=[9.0,9.5]")

@@ -171,3 +171,28 @@ def atomic_directory(final: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def exclusive_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Hold an advisory lock on `path` (created if missing) for the block; other holders wait.
+
+    Processes that would build the same cached artifact (torchrun ranks, multirun jobs on one
+    machine) take it so that one builds and the others then find the artifact done. Where the
+    filesystem refuses flock (some network filesystems), the block runs unlocked: the atomic
+    renames still keep every artifact whole, only the work may be done twice.
+    """
+    import fcntl  # noqa: PLC0415 (POSIX only; imported where used)
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        except OSError:
+            yield
+            return
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)

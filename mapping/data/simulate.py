@@ -18,7 +18,9 @@ from tqdm import tqdm
 
 from engine.kernels.device import cuda_available
 from engine.sim.simulator import SensorSimulator
-from mapping.data.io import atomic_directory, atomic_write_json, config_hash, write_array, write_depth, write_image
+from mapping.data.io import (
+    atomic_directory, atomic_write_json, config_hash, exclusive_lock, write_array, write_depth, write_image,
+)  # fmt: skip
 from mapping.data.records import Camera, Frame, Trip
 from mapping.data.store import FORMAT_VERSION, WorldStore, vector_map_to_json, write_trip_json
 from mapping.data.synthetic import (
@@ -86,6 +88,14 @@ def simulate_world(cfg: WorldConfig, data_root: str | Path, device: str = "auto"
     root = world_dir(cfg, data_root)
     if (root / "world.json").is_file():
         return WorldStore.open(root)
+    # one process renders; others asking for the same world (torchrun ranks, multirun jobs) wait
+    with exclusive_lock(root.parent / f".{root.name}.lock"):
+        if (root / "world.json").is_file():
+            return WorldStore.open(root)
+        return _simulate(cfg, root, device, progress)
+
+
+def _simulate(cfg: WorldConfig, root: Path, device: str, progress: bool) -> WorldStore:
     device = resolve_device(device)
     cams, lidar = make_rig(cfg), make_lidar(cfg)
     locations = [build_location(cfg, i) for i in range(cfg.locations.count)]
