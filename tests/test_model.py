@@ -13,14 +13,15 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf.errors import ConfigKeyError
 
+from engine.kernels.bev_splat import _splat_bev, splat_bev
 from mapping.configs import register_configs, to_dataclass
-from mapping.conventions import BevGrid, model_bev_grid, normalize_points
+from mapping.conventions import model_bev_grid, normalize_points
 from mapping.model import DepthBins, MapModel, ModelConfig
 from mapping.model.backbone import ResNet, load_torchvision_state_dict
 from mapping.model.config import BackboneConfig
 from mapping.model.decoder import MapDecoder, PointSamplingAttention, points_to_grid
 from mapping.model.neck import FPN
-from mapping.model.view_transform import bev_cells, frustum_points, splat_bev
+from mapping.model.view_transform import bev_cells, frustum_points
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -319,7 +320,7 @@ def test_splat_puts_a_known_point_into_its_bev_cell():
     prob[0, 0, kbin, i, j] = 0.75
     context = torch.zeros(1, 1, 2, *hw)
     context[0, 0, :, i, j] = torch.tensor([2.0, -1.0])
-    bev = splat_bev(prob, context, cells, grid)
+    bev = splat_bev(prob, context, cells, grid.shape)
     row, col = np.floor(grid.xy_to_pixel(np.array([12.3, 2.1]))).astype(int)
     assert (row, col) == (29, 21)
     expected = torch.zeros(1, 2, *grid.shape)
@@ -329,24 +330,32 @@ def test_splat_puts_a_known_point_into_its_bev_cell():
     assert bev_cells(torch.tensor([[12.3, 2.1, 2.5], [31.0, 0.0, 0.0]]), grid, (-2.0, 2.0)).tolist() == [-1, -1]
 
 
-def test_splat_matches_a_loop_and_gradcheck():
-    grid = BevGrid((-2.0, 2.0), (-1.0, 1.0), 0.5)  # 8 x 4 cells
-    g = torch.Generator().manual_seed(0)
-    b, n, d, c, h, w = 2, 2, 3, 2, 2, 3
-    prob = torch.rand(b, n, d, h, w, generator=g, dtype=torch.float64)
-    context = torch.randn(b, n, c, h, w, generator=g, dtype=torch.float64)
-    cells = torch.randint(-1, grid.height * grid.width, (b, n, d, h, w), generator=g)
-    cells[0, 0, 0, 0, :2] = 5  # duplicates must add up
-    out = splat_bev(prob, context, cells, grid)
-    ref = torch.zeros(b, c, grid.height * grid.width, dtype=torch.float64)
-    for idx in np.ndindex(*cells.shape):
-        cell = int(cells[idx])
-        if cell >= 0:
-            bi, ni, di, hi, wi = idx
-            ref[bi, :, cell] += prob[idx] * context[bi, ni, :, hi, wi]
-    assert torch.allclose(out.flatten(2), ref, atol=1e-12)  # float64, same sums in another order
-    inputs = (prob.requires_grad_(), context.requires_grad_())
-    assert torch.autograd.gradcheck(lambda p, x: splat_bev(p, x, cells, grid), inputs)
+def test_model_with_splat_kernel_matches_the_materialising_splat():
+    # The warp splat against the outer-product + index_add_ it replaced (its twin), through
+    # the whole tiny model: outputs and every parameter's gradient (the kernel's own values
+    # and gradients: tests/test_bev_splat.py).
+    torch.manual_seed(0)
+    model = MapModel(preset("tiny")).eval()  # eval: no dropout, BN of running statistics
+    images, k, c2e = tiny_inputs(b=1, n=2)  # batches of several samples: tests/test_bev_splat.py
+    runs = []
+    for splat in (splat_bev, _splat_bev):
+        model.view_transform.splat = splat
+        model.zero_grad(set_to_none=True)
+        out = model(images, k, c2e)
+        # no depth_logits term: the depth branch then learns through the splat alone
+        (out.points.sum() + out.cls_logits.sum() + out.bev_seg.square().mean()).backward()
+        runs.append((out, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (out, grads), (ref, ref_grads) = runs
+    assert grads.keys() == ref_grads.keys()
+    depth_head = f"view_transform.depth_net.depth_conv.{len(model.view_transform.depth_net.depth_conv) - 1}.weight"
+    assert ref_grads[depth_head].abs().max() > 0 and out.bev_seg.abs().max() > 0
+    # float32, the same BEV sums in another order: rounding of ~1e-7 relative, amplified a
+    # little through the BEV encoder and the decoder.
+    for name in ("bev_seg", "points", "cls_logits", "depth_logits"):
+        torch.testing.assert_close(getattr(out, name), getattr(ref, name), rtol=1e-4, atol=1e-5, msg=name)
+    for name, g in grads.items():
+        scale = ref_grads[name].abs().max().item()
+        torch.testing.assert_close(g, ref_grads[name], rtol=1e-3, atol=1e-4 * scale + 1e-12, msg=name)
 
 
 def test_points_to_grid_samples_the_cell_of_a_point():

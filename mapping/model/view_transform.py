@@ -15,6 +15,8 @@ Conventions
   (column 0 at the left edge y = y_max). A point lands in
   row floor((x_max - x) / res), column floor((y_max - y) / res); points outside the
   range or z_range are dropped.
+- The splat (engine.kernels.bev_splat.splat_bev) sums depth_prob x context per BEV cell
+  without materialising their outer product (B N D h w C values), in float32 under AMP.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from engine.kernels.bev_splat import splat_bev
 from mapping.conventions import BevGrid
 from mapping.model.depth_net import DepthNet, camera_params
 
@@ -92,25 +95,6 @@ def bev_cells(points: torch.Tensor, grid: BevGrid, z_range: tuple[float, float])
     return torch.where(ok, flat, torch.full_like(flat, -1)).long()
 
 
-def splat_bev(depth_prob: torch.Tensor, context: torch.Tensor, cells: torch.Tensor, grid: BevGrid) -> torch.Tensor:
-    """Sum-pool depth_prob (B, N, D, h, w) x context (B, N, C, h, w) into (B, C, H, W) at `cells` (B, N, D, h, w).
-
-    Cells of -1 go to a discarded extra row, which keeps the shapes static (no
-    boolean indexing, no host sync on CUDA). Accumulates in float32 at least (float64 stays).
-    """
-    b, n, c, h, w = context.shape
-    if depth_prob.shape[:2] != (b, n) or depth_prob.shape[3:] != (h, w) or cells.shape != depth_prob.shape:
-        shapes = f"depth_prob {tuple(depth_prob.shape)}, context {tuple(context.shape)}, cells {tuple(cells.shape)}"
-        raise ValueError(f"splat_bev: expected (B, N, D, h, w), (B, N, C, h, w), (B, N, D, h, w); got {shapes}")
-    num_cells = grid.height * grid.width
-    dt = torch.promote_types(context.dtype, torch.float32)
-    feats = depth_prob.to(dt)[..., None] * context.to(dt).permute(0, 1, 3, 4, 2)[:, :, None]  # (B, N, D, h, w, C)
-    batch = torch.arange(b, device=cells.device).view(b, 1, 1, 1, 1) * num_cells
-    index = torch.where(cells >= 0, cells + batch, torch.full_like(cells, b * num_cells))
-    out = feats.new_zeros(b * num_cells + 1, c).index_add_(0, index.reshape(-1), feats.reshape(-1, c))
-    return out[:-1].view(b, grid.height, grid.width, c).permute(0, 3, 1, 2).contiguous()
-
-
 class BevEncoder(nn.Module):
     """Three conv-BN-ReLU layers, the middle one of stride k (MapTRv2's LSS downsample block).
 
@@ -129,7 +113,13 @@ class BevEncoder(nn.Module):
 
 
 class LiftSplat(nn.Module):
-    """Image features of every camera -> BEV features on `grid` and depth logits."""
+    """Image features of every camera -> BEV features on `grid` and depth logits.
+
+    `splat` is the pooling op (depth_prob, context, cells, (H, W)) -> (B, C, H, W): the warp
+    kernel; tests and benchmarks swap in its pure-torch twin on an instance.
+    """
+
+    splat = staticmethod(splat_bev)
 
     def __init__(
         self,
@@ -167,12 +157,24 @@ class LiftSplat(nn.Module):
         depth_logits, context = self.depth_net(feats.flatten(0, 1), cam)
         depth_logits = depth_logits.view(b, n, -1, h, w)
         with torch.autocast(feats.device.type, enabled=False):
-            points = frustum_points((h, w), stride, self.bins, intrinsics, cam_to_ego, img_aug)
-            cells = bev_cells(points, self.splat_grid, self.z_range)
-            cells = cells.masked_fill(~_inside_image((h, w), stride, image_hw, feats.device), -1)
+            cells = self.splat_cells((h, w), stride, intrinsics, cam_to_ego, img_aug, image_hw)
             prob = depth_logits.to(torch.promote_types(depth_logits.dtype, torch.float32)).softmax(dim=2)
-            bev = splat_bev(prob, context.view(b, n, -1, h, w), cells, self.splat_grid)
+            bev = self.splat(prob, context.view(b, n, -1, h, w), cells, self.splat_grid.shape)
         return self.encoder(bev.to(feats.dtype)), depth_logits
+
+    def splat_cells(
+        self,
+        feat_hw: tuple[int, int],
+        stride: int,
+        intrinsics: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        img_aug: torch.Tensor,
+        image_hw: tuple[int, int],
+    ) -> torch.Tensor:
+        """(B, N, D, h, w) flat splat-grid cell of every frustum point, -1 where it is dropped."""
+        points = frustum_points(feat_hw, stride, self.bins, intrinsics, cam_to_ego, img_aug)
+        cells = bev_cells(points, self.splat_grid, self.z_range)
+        return cells.masked_fill(~_inside_image(feat_hw, stride, image_hw, intrinsics.device), -1)
 
 
 def _inside_image(feat_hw: tuple[int, int], stride: int, image_hw: tuple[int, int], device: torch.device):
