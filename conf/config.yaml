@@ -10,6 +10,7 @@ defaults:
   - assign: default
   - data: default
   - train: default
+  - source: synthetic  # or nuscenes (conf/source/): which data the scripts open
   - _self_
 
 data_root: ${oc.env:PMT_DATA_ROOT,data}  # relative to the working directory

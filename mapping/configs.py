@@ -23,6 +23,7 @@ GROUP_SCHEMAS: dict[str, str] = {
     "world": "mapping.data.synthetic.config:WorldConfig",
     "segmenter": "mapping.semantics.segmenters:SegmenterConfig",
     "nuscenes": "mapping.data.nuscenes:NuScenesConfig",
+    "source": "mapping.data.source:SourceConfig",
     "maptr": "mapping.labels.export_maptr:MaptrExportConfig",
     "post": "mapping.labels.post:PostConfig",
     "labels": "mapping.labels.pipeline:LabelsConfig",
@@ -31,6 +32,9 @@ GROUP_SCHEMAS: dict[str, str] = {
     "data": "mapping.train.config:DataConfig",
     "train": "mapping.train.config:TrainConfig",
     "recon": "engine.recon.config:ReconConfig",
+    "centerline": "mapping.labels.centerline:CenterlineConfig",
+    "semisup": "mapping.train.semisup:SemisupConfig",
+    "report": "mapping.report.config:ReportConfig",
 }
 
 

@@ -32,6 +32,10 @@ class MapClass(enum.IntEnum):
 
 MAP_CLASS_NAMES: tuple[str, ...] = ("divider", "ped_crossing", "boundary")
 POLYGON_CLASSES: frozenset[int] = frozenset({int(MapClass.PED_CROSSING)})
+# Optional fourth element class (data.centerlines, mapping.labels.centerline): lane centrelines,
+# polylines in the driving direction. Not a MapClass: the three map classes stay the default task.
+CENTERLINE_CLASS = 3
+ELEMENT_CLASS_NAMES: tuple[str, ...] = MAP_CLASS_NAMES + ("centerline",)  # every class id an element may carry
 
 
 class RoadClass(enum.IntEnum):

@@ -108,6 +108,13 @@ def resample_polylines_torch(
         raise ValueError(f"counts must be (M,) = ({m},) with values in [1, {p}], got {counts.tolist()}")
     if m == 0:
         return points.new_zeros((0, num_points, 2))
+    return _resample_runs(points, num_points, counts)
+
+
+def _resample_runs(points: torch.Tensor, num_points: int, counts: torch.Tensor) -> torch.Tensor:
+    """resample_polylines_torch without the validation (which synchronises with the device)."""
+    m, p, _ = points.shape
+    dev = points.device
     if p == 1:
         return points.expand(m, num_points, 2).clone()
     seg = _safe_norm(points[:, 1:] - points[:, :-1])
@@ -280,12 +287,14 @@ def grid_for_mask(shape: tuple[int, int], bev: BevGrid = BEV) -> BevGrid:
     return bev.with_resolution(res_x)
 
 
-def _check_mask(mask, grid: BevGrid | None) -> BevGrid:
-    if mask.ndim != 2:
-        raise ValueError(f"mask must be an (H, W) raster, got shape {tuple(mask.shape)}")
-    grid = grid_for_mask(tuple(mask.shape)) if grid is None else grid
-    if tuple(mask.shape) != grid.shape:
-        raise ValueError(f"mask shape {tuple(mask.shape)} does not match the grid's {grid.shape}")
+def _check_mask(mask, grid: BevGrid | None, stacked: bool = False) -> BevGrid:
+    if mask.ndim != 2 + stacked:
+        want = "a (K, H, W) stack of rasters" if stacked else "an (H, W) raster"
+        raise ValueError(f"mask must be {want}, got shape {tuple(mask.shape)}")
+    shape = tuple(mask.shape[-2:])
+    grid = grid_for_mask(shape) if grid is None else grid
+    if shape != grid.shape:
+        raise ValueError(f"mask shape {shape} does not match the grid's {grid.shape}")
     return grid
 
 
@@ -406,14 +415,15 @@ class MaskSplit:
     uncut: torch.Tensor  # (M,) bool, no vertex or edge of the element touches a masked cell
 
 
-def _edges_observed(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def _edges_observed(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     """(..., 2) pixel-coordinate segment ends -> (...) whether every cell the segment crosses is observed.
 
+    mask (K, H, W); offset (...) the flat start (k H W) of each segment's raster.
     Exact, without sampling: the segment enters a new cell only where it crosses a row
     or column line, and the cells on both sides of each crossing point are the ones it
     passes through (the end cells are the vertices' own, checked by the caller).
     """
-    h, w = mask.shape
+    h, w = mask.shape[-2:]
     flat = mask.reshape(-1)
     ok = torch.ones(a.shape[:-1], dtype=torch.bool, device=a.device)
     d = b - a
@@ -432,7 +442,7 @@ def _edges_observed(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> tor
         line = line.long().clamp(1, size - 1)  # crossings lie strictly inside the raster
         # flat indices of the cells before and after each crossing: one gather for both
         lin = line * w + cross if axis == 0 else cross * w + line
-        lin = torch.stack([lin - (w if axis == 0 else 1), lin], dim=-1)
+        lin = torch.stack([lin - (w if axis == 0 else 1), lin], dim=-1) + offset[..., None, None]
         seen = torch.take(flat, lin).all(dim=-1)
         valid = torch.arange(count, device=a.device) < n_cross[..., axis : axis + 1]
         ok &= (seen | ~valid).all(dim=-1)
@@ -449,6 +459,7 @@ def split_by_mask(
     num_points: int = NUM_POINTS,
     reclose_cut_polygons: bool = False,
     normalized: bool = False,
+    mask_index: torch.Tensor | None = None,
 ) -> MaskSplit:
     """Split a batch of elements by a BEV mask, vectorised; same result as split_element_by_mask per row.
 
@@ -456,9 +467,11 @@ def split_by_mask(
     [0, 1]^2 over the grid's range (mapping.conventions.normalize_points), in which case
     the runs come back normalised too. A tensor, or an array converted to float64 on the CPU;
     closed (M,) bool marks polygons (stored closed or not); mask (H, W) bool, True =
-    observed, on the same device; grid defaults to the BEV range at the mask's
-    resolution. Runs on the points' device; the number of runs (and of grid lines an
-    edge crosses) is data dependent, so a call synchronises with the device a few times.
+    observed, on the same device, or a stack (K, H, W) of masks with mask_index (M,) naming
+    each element's (e.g. one per sample, for every decoder layer's predictions at once);
+    grid defaults to the BEV range at the mask's resolution. Runs on the points' device;
+    the number of runs (and of grid lines an edge crosses) is data dependent, so a call
+    synchronises with the device a few times (the same few for any batch size).
     """
     if not isinstance(points, torch.Tensor):
         points = torch.as_tensor(np.asarray(points, dtype=np.float64))
@@ -470,11 +483,21 @@ def split_by_mask(
     mask = torch.as_tensor(mask, device=dev)
     if mask.dtype != torch.bool:
         raise TypeError(f"mask must be bool (True = observed), got {mask.dtype}")
-    grid = _check_mask(mask, grid)
+    grid = _check_mask(mask, grid, stacked=mask_index is not None)
     closed = torch.as_tensor(closed, dtype=torch.bool, device=dev)
     m, n, _ = points.shape
     if closed.shape != (m,):
         raise ValueError(f"closed must have shape ({m},), got {tuple(closed.shape)}")
+    if mask_index is None:  # one mask for all: a stack of one
+        mask, mask_index = mask[None], torch.zeros(m, dtype=torch.long, device=dev)
+    else:
+        mask_index = torch.as_tensor(mask_index, device=dev)
+        if mask_index.shape != (m,) or mask_index.dtype not in (torch.int32, torch.int64):
+            raise ValueError(f"mask_index must be ({m},) integers, got {tuple(mask_index.shape)} {mask_index.dtype}")
+        lo_hi = torch.aminmax(mask_index) if m else None
+        if lo_hi is not None and (int(lo_hi.min) < 0 or int(lo_hi.max) >= mask.shape[0]):
+            raise ValueError(f"mask_index must lie in 0..{mask.shape[0] - 1}, got {lo_hi.min}..{lo_hi.max}")
+        mask_index = mask_index.long()
     if min_points < 2:
         raise ValueError(f"min_points must be >= 2, got {min_points}")
     _check_num_points(num_points)
@@ -483,7 +506,7 @@ def split_by_mask(
         lo = points.new_tensor([grid.x_range[0], grid.y_range[0]])
         extent = points.new_tensor([grid.x_range[1] - grid.x_range[0], grid.y_range[1] - grid.y_range[0]])
         kw = dict(min_points=min_points, num_points=num_points, reclose_cut_polygons=reclose_cut_polygons)
-        res = split_by_mask(points * extent + lo, closed, mask, grid, **kw)
+        res = split_by_mask(points * extent + lo, closed, mask, grid, mask_index=mask_index, **kw)
         return MaskSplit((res.points - lo) / extent, res.source, res.closed, res.num_pieces, res.uncut)
 
     # pixel coordinates in float64 (the cut is discrete; only the final resampling is differentiable);
@@ -494,7 +517,8 @@ def split_by_mask(
     tol = 1e-6
     inside = (row >= -tol) & (row <= h + tol) & (col >= -tol) & (col <= w + tol)
     rc = torch.stack([row.clamp(0.0, h - _EDGE_EPS), col.clamp(0.0, w - _EDGE_EPS)], dim=-1)
-    cells = rc[..., 0].long().clamp(max=h - 1) * w + rc[..., 1].long().clamp(max=w - 1)
+    offset = (mask_index * (h * w))[:, None]  # (M, 1) start of each element's raster in the flat stack
+    cells = rc[..., 0].long().clamp(max=h - 1) * w + rc[..., 1].long().clamp(max=w - 1) + offset
     vert_ok = inside & torch.take(mask, cells)
 
     # edges j -> j+1 (polylines: j < N-1); rings wrap at n_ring (N-1 when stored closed)
@@ -504,7 +528,7 @@ def split_by_mask(
     exists = torch.where(closed[:, None], j < n_ring, j < n - 1)
     end = torch.where(closed[:, None], (j + 1) % n_ring, (j + 1).clamp(max=n - 1))
     rc_end = torch.gather(rc, 1, end[..., None].expand(-1, -1, 2))
-    edge_ok = exists & vert_ok & torch.gather(vert_ok, 1, end) & _edges_observed(rc, rc_end, mask)
+    edge_ok = exists & vert_ok & torch.gather(vert_ok, 1, end) & _edges_observed(rc, rc_end, mask, offset)
     uncut = (edge_ok | ~exists).all(dim=1)
 
     # unroll each cut ring to start after its first masked edge; an uncut ring starts at 0
@@ -527,12 +551,12 @@ def split_by_mask(
     run = torch.gather(points[src], 1, vid[..., None].expand(-1, -1, 2))
     ring_piece = closed[src] & uncut[src]
     reclose = closed[src] & ~uncut[src] if reclose_cut_polygons else torch.zeros_like(ring_piece)
-    if bool(reclose.any()):
+    if reclose_cut_polygons and bool(reclose.any()):
         rows = reclose.nonzero()[:, 0]
         run = run.clone()
         run[rows, count[rows]] = run[rows, 0]
         count = count + reclose.long()
-    out = resample_polylines_torch(run, num_points, count) if s else points.new_zeros((0, num_points, 2))
+    out = _resample_runs(run, num_points, count) if s else points.new_zeros((0, num_points, 2))
     piece_closed = ring_piece | reclose
     is_last = (torch.arange(num_points, device=dev) == num_points - 1)[None, :, None]
     out = torch.where(piece_closed[:, None, None] & is_last, out[:, :1], out)  # exact closure
@@ -540,6 +564,6 @@ def split_by_mask(
         points=out,
         source=src,
         closed=piece_closed,
-        num_pieces=torch.bincount(src, minlength=m),
+        num_pieces=torch.zeros(m, dtype=torch.long, device=dev).index_add_(0, src, torch.ones_like(src)),
         uncut=uncut,
     )

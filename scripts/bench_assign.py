@@ -3,23 +3,30 @@
 Problems: 50 queries x 20 points; 5-25 pseudo-labels, some of them fragments of one
 element interrupted by the mask; 0-8 predictions split into 2-3 subsegments (most of
 them predictions of a fragmented element, the rest distractors), others with 0-1
-subsegments. Costs come from mapping.train.costs.build_problem (timed separately).
+subsegments. Costs come from mapping.train.costs (timed separately).
 
 Timed on the same problems (one AssignmentProblem = one sample and decoder layer):
 - hungarian: plain one-to-one training (assign mask_aware=False);
-- ours: the default config (bounded subsets, dual bound, pruned CP-SAT);
+- ours: the default config (bounded subsets, dual bound, exact search over the subsets
+  the bound leaves, CP-SAT past enumeration_limit);
+- ours_cpsat: the same with the leftover program always handed to CP-SAT (the solver
+  before the exact search);
 - cpsat_full: the same subsets, the whole program handed to CP-SAT (no relaxation bound);
 - exhaustive: the paper's program over every same-class subset (our solver), the
   optimum the bounded candidates are compared with;
-- reference: the published implementation's approach as written (subsets of all
+- reference_cbc: the published implementation's approach as written (subsets of all
   border-touching labels by itertools.combinations, no cap; a local Hungarian per
   (prediction, subset); the full binary program with x for every pair, y for every
   (splittable prediction, subset), the inf-cost ones fixed to 0 by constraints, and
-  uncapped one-to-one matches of splittable predictions; no time limit). PuLP/CBC is not
-  installed here, so that program goes to CP-SAT with one worker and no limits (CBC is
-  single-threaded as the reference calls it).
+  uncapped one-to-one matches of splittable predictions) in PuLP + CBC, no time limit,
+  one thread (as the reference calls it; PuLP from the `bench` extra);
+- reference_cpsat (--reference cpsat): that program in CP-SAT, one worker, no limits.
+Then one training step's worth (--step BATCH LAYERS problems): the batched cost pass
+(build_problems) against one build_problem per problem, the solve serial and through
+assign_batch, and with --step-ms (a plain step from bench_train) the share of the step.
 
-Usage: python scripts/bench_assign.py [--problems 100] [--seed 0] [--threads 2]
+Usage: python scripts/bench_assign.py [--problems 100] [--seed 0] [--threads 2] [--reference cbc cpsat]
+       [--step 2 6] [--step-ms 166.9] [--device cuda]
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ import os
 import platform
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -39,7 +47,7 @@ from scipy.optimize import linear_sum_assignment
 
 from mapping.conventions import BEV, NUM_POINTS, normalize_points
 from mapping.train.assign import AssignConfig, assign, assign_batch
-from mapping.train.costs import AssignmentProblem, CostConfig, build_problem
+from mapping.train.costs import AssignmentProblem, CostConfig, build_problem, build_problems, stack_subsegments
 
 Q = 50
 
@@ -119,20 +127,57 @@ def make_problem(rng, cost_cfg: CostConfig):
             subs.append([_piece(pred, 0.0, 0.4), _piece(pred, 0.55, 1.0)])
     order = rng.permutation(Q)  # queries in no particular order
     norm = lambda a: torch.tensor(normalize_points(np.asarray(a)), dtype=torch.float32)  # noqa: E731
-    problem = build_problem(
+    inputs = Inputs(
         torch.tensor(np.array(logits)[order], dtype=torch.float32),
         norm(np.array(preds)[order]),
         torch.tensor(classes),
         norm(np.array(labels)),
         [norm(np.array(subs[i])) if len(subs[i]) else None for i in order],
-        cost_cfg,
     )
-    return problem, np.array(touches)
+    return inputs, np.array(touches)
 
 
-def reference_assign(problem: AssignmentProblem, touches: np.ndarray, scale: float = 1e4):
-    """The published implementation's assignment (see the module docstring); returns (cost, #vars)."""
-    q, g = problem.o2o_cost.shape
+@dataclass(frozen=True)
+class Inputs:
+    """The cost inputs of one synthetic sample (one decoder layer)."""
+
+    logits: torch.Tensor  # (Q, 3)
+    points: torch.Tensor  # (Q, L, 2) normalised
+    label_classes: torch.Tensor  # (G,)
+    label_points: torch.Tensor  # (G, L, 2)
+    subsegments: list  # (Q,) (k, L, 2) or None
+
+    def problem(self, cost_cfg: CostConfig) -> AssignmentProblem:
+        labels = (self.label_classes, self.label_points)
+        return build_problem(self.logits, self.points, *labels, self.subsegments, cost_cfg)
+
+    def to(self, device: torch.device) -> "Inputs":
+        subs = [None if t is None else t.to(device) for t in self.subsegments]
+        return Inputs(self.logits.to(device), self.points.to(device), self.label_classes.to(device),
+                      self.label_points.to(device), subs)  # fmt: skip
+
+
+def build_step(inputs: list[Inputs], cost_cfg: CostConfig) -> list[AssignmentProblem]:
+    """The problems of one training step (every sample x layer) in one batched cost pass."""
+    subs, src = [], []
+    for p, x in enumerate(inputs):
+        points, owner = stack_subsegments(x.subsegments, NUM_POINTS, x.points)
+        subs.append(points)
+        src.append(owner + p * Q)
+    return build_problems(
+        torch.stack([x.logits for x in inputs]), torch.stack([x.points for x in inputs]), list(range(len(inputs))),
+        [x.label_classes for x in inputs], [x.label_points for x in inputs], torch.cat(subs), torch.cat(src), cost_cfg,
+    )  # fmt: skip
+
+
+def reference_program(problem: AssignmentProblem, touches: np.ndarray):
+    """The published implementation's program: (subsets, y costs per (splittable prediction, subset)) or None.
+
+    Subsets: every combination of border-touching labels of one class, of every size from
+    2 to the most subsegments any prediction has (itertools.combinations, no cap); the
+    cost of (prediction, subset) is the local Hungarian matching of its subsegments to the
+    subset, infinite unless the sizes agree.
+    """
     counts = problem.subsegment_counts()
     starts = np.cumsum(counts) - counts
     split = np.flatnonzero(counts >= 2)
@@ -143,8 +188,7 @@ def reference_assign(problem: AssignmentProblem, touches: np.ndarray, scale: flo
         subsets += itertools.combinations(touch, size)
     subsets = [s for s in subsets if len({int(problem.label_classes[j]) for j in s}) == 1]
     if not subsets:
-        r, c = linear_sum_assignment(problem.o2o_cost)
-        return float(problem.o2o_cost[r, c].sum()), 0
+        return None
     o2m = np.full((len(split), len(subsets)), np.inf)
     for p, i in enumerate(split):
         rows = starts[i] + np.arange(counts[i])
@@ -153,6 +197,59 @@ def reference_assign(problem: AssignmentProblem, touches: np.ndarray, scale: flo
                 local = problem.sub_cost[rows][:, list(subset)]
                 lr, lc = linear_sum_assignment(local)
                 o2m[p, s] = local[lr, lc].sum()
+    return split, subsets, o2m
+
+
+def reference_assign_cbc(problem: AssignmentProblem, touches: np.ndarray):
+    """The reference's assignment as it runs: PuLP + CBC, no time limit -> (cost, #vars).
+
+    x for every (prediction, label), y for every (splittable prediction, subset), the
+    inf-cost y fixed to 0; every label exactly once; one-to-one matches capped at one only
+    for predictions that cannot split; float costs.
+    """
+    import pulp  # noqa: PLC0415 (optional: pip install '.[bench]')
+
+    q, g = problem.o2o_cost.shape
+    program = reference_program(problem, touches)
+    if program is None:
+        r, c = linear_sum_assignment(problem.o2o_cost)
+        return float(problem.o2o_cost[r, c].sum()), 0
+    split, subsets, o2m = program
+    lp_ = pulp.LpProblem("assignment", pulp.LpMinimize)
+    x = {(i, j): pulp.LpVariable(f"x_{i}_{j}", cat="Binary") for i in range(q) for j in range(g)}
+    y = {(p, s): pulp.LpVariable(f"y_{p}_{s}", cat="Binary") for p in range(len(split)) for s in range(len(subsets))}
+    covering = [[s for s, sub in enumerate(subsets) if j in sub] for j in range(g)]
+    lp_ += pulp.lpSum(float(problem.o2o_cost[i, j]) * v for (i, j), v in x.items()) + pulp.lpSum(
+        float(o2m[p, s]) * v for (p, s), v in y.items() if np.isfinite(o2m[p, s])
+    )
+    for j in range(g):
+        by_subset = pulp.lpSum(y[p, s] for p in range(len(split)) for s in covering[j])
+        lp_ += pulp.lpSum(x[i, j] for i in range(q)) + by_subset == 1
+    split_set = set(split.tolist())
+    for i in range(q):
+        if i not in split_set:
+            lp_ += pulp.lpSum(x[i, j] for j in range(g)) <= 1
+    for p, i in enumerate(split):
+        lp_ += pulp.lpSum(y[p, s] for s in range(len(subsets))) <= 1
+        for j in range(g):
+            if covering[j]:
+                lp_ += x[i, j] + pulp.lpSum(y[p, s] for s in covering[j]) <= 1
+    for (p, s), v in y.items():
+        if np.isinf(o2m[p, s]):
+            lp_ += v == 0
+    status = lp_.solve(pulp.PULP_CBC_CMD(msg=False, threads=1))
+    assert pulp.LpStatus[status] == "Optimal", pulp.LpStatus[status]
+    return float(pulp.value(lp_.objective)), len(x) + len(y)
+
+
+def reference_assign_cpsat(problem: AssignmentProblem, touches: np.ndarray, scale: float = 1e4):
+    """The same program in CP-SAT (one worker, no limit; integer costs x scale) -> (cost, #vars)."""
+    q, g = problem.o2o_cost.shape
+    program = reference_program(problem, touches)
+    if program is None:
+        r, c = linear_sum_assignment(problem.o2o_cost)
+        return float(problem.o2o_cost[r, c].sum()), 0
+    split, subsets, o2m = program
     model = cp_model.CpModel()
     x = {(i, j): model.new_bool_var("") for i in range(q) for j in range(g)}
     y = {(p, s): model.new_bool_var("") for p in range(len(split)) for s in range(len(subsets))}
@@ -187,6 +284,9 @@ def reference_assign(problem: AssignmentProblem, touches: np.ndarray, scale: flo
     return solver.objective_value / scale, len(x) + len(y)
 
 
+REFERENCE_SOLVERS = {"cbc": reference_assign_cbc, "cpsat": reference_assign_cpsat}
+
+
 def _timed(fn, *args, repeats: int = 1):
     """(result, median wall ms over repeats): the median damps other processes' noise."""
     ms = []
@@ -197,27 +297,48 @@ def _timed(fn, *args, repeats: int = 1):
     return out, float(np.median(ms))
 
 
+def _row(name: str, t, base: float) -> str:
+    t = np.asarray(t)
+    return (f"{name:<16}{np.median(t):>10.2f}{np.percentile(t, 99):>10.2f}{t.mean():>10.2f}{t.max():>10.2f}"
+            f"{base / np.median(t):>9.1f}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3, help="timings per problem and approach (median)")
-    args = ap.parse_args()
+    ap.add_argument("--reference", nargs="+", default=["cbc"], choices=list(REFERENCE_SOLVERS),
+                    help="solvers of the reference's program: PuLP + CBC as published, CP-SAT as a stand-in")
+    ap.add_argument("--ref-repeats", type=int, default=1)
+    ap.add_argument("--step", type=int, nargs=2, default=(2, 6), metavar=("BATCH", "LAYERS"),
+                    help="problems of one training step: samples x decoder layers")
+    ap.add_argument("--device", default="cpu", help="where the step's cost pass runs (the solver is on the host)")
+    ap.add_argument("--step-ms", type=float, default=None,
+                    help="plain training step time (ms, e.g. from bench_train) for the share of step time")
+    args = ap.parse_args()  # fmt: skip
+    if "cbc" in args.reference:
+        try:
+            import pulp  # noqa: F401, PLC0415
+        except ImportError:
+            raise SystemExit("PuLP is not installed: pip install -e '.[bench]' (or --reference cpsat)") from None
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
     cost_cfg = CostConfig()
-    problems, cost_ms = [], []
+    problems, inputs, cost_ms = [], [], []
     for _ in range(args.problems + 3):
-        (prob, touches), ms = _timed(make_problem, rng, cost_cfg)
+        x, touches = make_problem(rng, cost_cfg)
+        prob, ms = _timed(x.problem, cost_cfg)
         problems.append((prob, touches))
+        inputs.append(x)
         cost_ms.append(ms)
-    problems, cost_ms = problems[3:], cost_ms[3:]  # the first ones compile warp kernels
+    problems, inputs, cost_ms = problems[3:], inputs[3:], cost_ms[3:]  # the first ones compile warp kernels
 
-    ours = AssignConfig()
     variants = {
         "hungarian": AssignConfig(mask_aware=False),
-        "ours": ours,
+        "ours": AssignConfig(),
+        "ours_cpsat": AssignConfig(enumeration_limit=0),  # step 4 always by CP-SAT (before the exact search)
         "cpsat_full": AssignConfig(use_relaxation_bound=False),
         "exhaustive": AssignConfig(candidates_per_subsegment=0, max_label_distance_m=math.inf, max_subset_size=8),
     }
@@ -227,7 +348,10 @@ def main() -> None:
     for cfg in variants.values():
         for prob, _ in problems[:5]:
             assign(prob, cfg)
-    times = {k: [] for k in [*variants, "reference"]}
+    refs = {f"reference_{k}": REFERENCE_SOLVERS[k] for k in args.reference}
+    for fn in refs.values():
+        fn(*problems[0])
+    times = {k: [] for k in [*variants, *refs]}
     costs = {k: [] for k in times}
     statuses: dict[str, list[float]] = {}
     ref_vars = []
@@ -238,41 +362,66 @@ def main() -> None:
             costs[name].append(r.cost)
             if name == "ours":
                 statuses.setdefault(r.status.value, []).append(ms)
-        (c, nv), ms = _timed(reference_assign, prob, touches, repeats=args.repeats)
-        times["reference"].append(ms)
-        costs["reference"].append(c)
-        ref_vars.append(nv)
+        for name, fn in refs.items():
+            (c, nv), ms = _timed(fn, prob, touches, repeats=args.ref_repeats)
+            times[name].append(ms)
+            costs[name].append(c)
+        ref_vars.append(nv if refs else 0)
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs visible; "
-          f"python {platform.python_version()}, ortools CP-SAT, scipy linear_sum_assignment")
+          f"python {platform.python_version()}, ortools CP-SAT, scipy linear_sum_assignment"
+          + (f", PuLP {__import__('pulp').__version__} + CBC" if "cbc" in args.reference else ""))  # fmt: skip
     counts = np.array([p.num_labels for p, _ in problems])
     splits = np.array([(p.subsegment_counts() >= 2).sum() for p, _ in problems])
     print(f"{len(problems)} problems: Q={Q}, labels {counts.min()}-{counts.max()} (median {np.median(counts):.0f}), "
-          f"split predictions {splits.min()}-{splits.max()} (median {np.median(splits):.0f})")
-    print(f"cost matrices (build_problem, CPU warp raster 128x64): median {np.median(cost_ms):.1f} ms")
-    base = np.median(times["reference"])
-    print(f"\n{'approach':<14}{'median ms':>10}{'p99 ms':>10}{'mean ms':>10}{'max ms':>10}{'ref/x':>8}")
+          f"split predictions {splits.min()}-{splits.max()} (median {np.median(splits):.0f})")  # fmt: skip
+    print(f"cost matrices, one problem at a time (build_problem, CPU warp raster 128x64): "
+          f"median {np.median(cost_ms):.1f} ms")  # fmt: skip
+    base = np.median(times[next(iter(refs))]) if refs else np.median(times["ours"])
+    print(f"\nper sample and decoder layer (solve only; ref/x: speed-up over the first reference)")
+    print(f"{'approach':<16}{'median ms':>10}{'p99 ms':>10}{'mean ms':>10}{'max ms':>10}{'ref/x':>9}")
     for name, t in times.items():
-        t = np.array(t)
-        print(f"{name:<14}{np.median(t):>10.2f}{np.percentile(t, 99):>10.2f}{t.mean():>10.2f}{t.max():>10.2f}"
-              f"{base / np.median(t):>8.1f}")
+        print(_row(name, t, base))
     paths = ", ".join(f"{k} {len(v)} (median {np.median(v):.2f} ms, max {max(v):.2f})" for k, v in statuses.items())
     print(f"\nours, by solve path: {paths}")
     ex, ou = np.array(costs["exhaustive"]), np.array(costs["ours"])
     worse = ou > ex + 1e-6
     print(f"ours vs exhaustive optimum: equal in {(~worse).sum()}/{len(ex)}; "
-          f"mean excess where worse {np.mean((ou - ex)[worse]) if worse.any() else 0:.4f} cost units")
-    print(f"reference program: median {np.median(ref_vars):.0f} variables (max {max(ref_vars)}); "
-          f"its optimum is lower than ours (uncapped one-to-one) in "
-          f"{(np.array(costs['reference']) < ou - 1e-6).sum()}/{len(ou)} problems")
+          f"mean excess where worse {np.mean((ou - ex)[worse]) if worse.any() else 0:.4f} cost units")  # fmt: skip
+    same = np.abs(np.array(costs["ours_cpsat"]) - ou) <= 1e-9
+    print(f"ours (exact search) vs ours_cpsat: same optimal cost in {same.sum()}/{len(ou)}")
+    for name in refs:
+        rc = np.array(costs[name])
+        # 1e-3: CP-SAT optimises costs rounded to 1e-4 per term, CBC the float costs
+        print(f"{name}: median {np.median(ref_vars):.0f} variables (max {max(ref_vars)}); its optimum is lower than "
+              f"ours (uncapped one-to-one) in {(rc < ou - 1e-3).sum()}/{len(ou)} problems, higher in "
+              f"{(rc > ou + 1e-3).sum()}")  # fmt: skip
+    _step(problems, inputs, cost_cfg, variants, times, refs, args)
 
-    # one training step's worth: 4 samples x 6 decoder layers, serial vs a thread pool
-    batch = [p for p, _ in problems[:24]]
+
+def _step(problems, inputs, cost_cfg, variants, times, refs, args) -> None:
+    """One training step's worth: every sample x layer, costs batched, solved serially and pooled."""
+    n = args.step[0] * args.step[1]
+    batch, xs = [p for p, _ in problems[:n]], [x.to(torch.device(args.device)) for x in inputs[:n]]
+    build_step(xs, cost_cfg)
+    built = np.median([_timed(build_step, xs, cost_cfg)[1] for _ in range(3)])
+    one_by_one = np.median([_timed(lambda: [x.problem(cost_cfg) for x in xs])[1] for _ in range(3)])
+    ours = variants["ours"]
     with ThreadPoolExecutor(args.threads) as pool:
         assign_batch(batch, ours, pool)
         serial = np.median([_timed(lambda: [assign(p, ours) for p in batch])[1] for _ in range(5)])
         pooled = np.median([_timed(assign_batch, batch, ours, pool)[1] for _ in range(5)])
-    print(f"\n24 problems (4 samples x 6 layers): serial {serial:.1f} ms, {args.threads} threads {pooled:.1f} ms")
+    print(f"\none step ({args.step[0]} samples x {args.step[1]} layers = {n} problems, costs on {args.device}): "
+          f"cost matrices batched "
+          f"{built:.1f} ms (one at a time {one_by_one:.1f} ms); solve serial {serial:.1f} ms, "
+          f"assign_batch ({args.threads} threads for CP-SAT) {pooled:.1f} ms")  # fmt: skip
+    per_step = {name: float(np.sum(t[:n])) for name, t in times.items()}
+    line = ", ".join(f"{k} {v:.1f} ms" for k, v in per_step.items() if k in ("hungarian", "ours", *refs))
+    print(f"solve time summed over the step's problems: {line}")
+    if args.step_ms:
+        total = built + pooled
+        print(f"share of a {args.step_ms:.1f} ms step: ours (costs + solve) {100 * total / args.step_ms:.1f} %; "
+              + ", ".join(f"{k} {100 * (built + per_step[k]) / args.step_ms:.0f} %" for k in refs))  # fmt: skip
 
 
 if __name__ == "__main__":

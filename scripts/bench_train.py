@@ -11,7 +11,12 @@ measured in the same process.
     python scripts/bench_train.py --preset r50 --device cuda --batch 4 --amp   # GPU numbers
     python scripts/bench_train.py --preset tiny --device cpu --height 56 --width 200
 Modes: plain (Hungarian, MapTRv2 losses), plain_dice (+ rendered Dice cost 10 and loss 15),
-mask_aware (CP-SAT hybrid assignment + masked Dice / BEV / focal exclusion).
+mask_aware (hybrid assignment + masked Dice / BEV / focal exclusion); the default set.
+mask_aware_before / plain_before: the same losses with the assignment as it ran before
+the batched pass (split, costs and problem one (layer, sample) at a time; mask-aware:
+the program left after the bound always to CP-SAT, on a thread pool), the baselines of
+the speed-up in one process.
+The assign column is also printed as a share of the step.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import math
 import platform
 import statistics
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -32,12 +38,12 @@ from mapping.configs import register_configs, to_dataclass
 from mapping.conventions import MASK_SPLIT_SHAPE, normalize_points
 from mapping.geometry import resample_polyline
 from mapping.model import MapModel, ModelConfig
-from mapping.train.assign import AssignConfig
+from mapping.train.assign import AssignConfig, assign
 from mapping.train.config import LossConfig, TrainConfig
-from mapping.train.costs import CostConfig
+from mapping.train.costs import CostConfig, build_problem
 from mapping.train.dataset import Batch
 from mapping.train.losses import MapCriterion
-from mapping.train.matching import make_assigner
+from mapping.train.matching import Matching, hungarian_match, make_assigner, split_predictions
 from mapping.train.trainer import build_optimizer
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -48,7 +54,53 @@ MODES = {
         AssignConfig(mask_aware=True),
         LossConfig(dice_weight=15.0, dir_mode="self", dir_weight=0.002, bev_masked=True, cls_exclude_masked=True),
     ),
+    "plain_before": (AssignConfig(mask_aware=False, cost=CostConfig(dice_weight=0.0)), LossConfig()),
+    "mask_aware_before": (
+        AssignConfig(mask_aware=True, enumeration_limit=0),
+        LossConfig(dice_weight=15.0, dir_mode="self", dir_weight=0.002, bev_masked=True, cls_exclude_masked=True),
+    ),
 }
+DEFAULT_MODES = ["plain", "plain_dice", "mask_aware"]
+
+
+class PerProblemAssigner:
+    """The mask-aware assignment one (layer, sample) at a time, solved on a thread pool (the former path)."""
+
+    def __init__(self, cfg: AssignConfig):
+        self.cfg, self.pool = cfg, ThreadPoolExecutor(max_workers=cfg.num_threads)
+
+    def __call__(self, outputs, batch: Batch) -> list[list[Matching]]:
+        problems = []
+        for layer in range(outputs.num_layers):
+            for b in range(batch.size):
+                logits = outputs.cls_logits[layer, b].detach().float()
+                points = outputs.points[layer, b].detach().float()
+                one = torch.zeros(points.shape[0], dtype=torch.long, device=points.device)
+                split = split_predictions(points, logits, batch.bev_mask[b][None], one)
+                problems.append(build_problem(logits, points, *batch.labels(b), split, self.cfg.cost))
+        results = list(self.pool.map(lambda p: assign(p, self.cfg), problems))
+        flat = [Matching(r, p.subsegment_counts() == 0) for r, p in zip(results, problems)]
+        return [flat[k : k + batch.size] for k in range(0, len(flat), batch.size)]
+
+
+class PerProblemHungarian:
+    """The plain assignment one (layer, sample) at a time: costs, copy, Hungarian (the former path)."""
+
+    def __init__(self, cfg: AssignConfig):
+        self.cost = cfg.cost
+
+    def __call__(self, outputs, batch: Batch) -> list[list[Matching]]:
+        q = outputs.points.shape[2]
+        return [
+            [Matching(hungarian_match(outputs.cls_logits[layer, b], outputs.points[layer, b], *batch.labels(b),
+                                      self.cost), np.zeros(q, bool)) for b in range(batch.size)]
+            for layer in range(outputs.num_layers)
+        ]  # fmt: skip
+
+
+def make_mode_assigner(mode: str, cfg: AssignConfig):
+    before = {"mask_aware_before": PerProblemAssigner, "plain_before": PerProblemHungarian}
+    return before[mode](cfg) if mode in before else make_assigner(cfg)
 
 
 def load_preset(name: str, overrides: list[str]) -> ModelConfig:
@@ -122,8 +174,9 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_mode(model, batch, assign_cfg, loss_cfg, device, amp: bool, warmup: int, iters: int) -> dict[str, float]:
-    assigner, criterion = make_assigner(assign_cfg), MapCriterion(loss_cfg)
+def time_mode(model, batch, mode, device, amp: bool, warmup: int, iters: int) -> dict[str, float]:
+    assign_cfg, loss_cfg = MODES[mode]
+    assigner, criterion = make_mode_assigner(mode, assign_cfg), MapCriterion(loss_cfg)
     opt = build_optimizer(model, TrainConfig())
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     phases: dict[str, list[float]] = {k: [] for k in ("forward", "assign", "loss", "backward_step", "total")}
@@ -153,6 +206,23 @@ def time_mode(model, batch, assign_cfg, loss_cfg, device, amp: bool, warmup: int
     return {k: statistics.median(v) for k, v in phases.items()}
 
 
+def time_assigners(model, batch, modes, device, amp: bool, warmup: int, iters: int) -> dict[str, dict[str, float]]:
+    """The assignment phase alone on one forward's outputs, the modes interleaved round-robin
+    (so that other load on the machine hits them alike): median and min seconds."""
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16, enabled=amp):
+        out = model(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
+    assigners = {m: make_mode_assigner(m, MODES[m][0]) for m in modes}
+    times: dict[str, list[float]] = {m: [] for m in modes}
+    for it in range(warmup + iters):
+        for m, assigner in assigners.items():
+            _sync(device)
+            t0 = time.perf_counter()
+            assigner(out, batch)
+            if it >= warmup:
+                times[m].append(time.perf_counter() - t0)
+    return {m: {"assign_median": statistics.median(t), "assign_min": min(t)} for m, t in times.items()}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="r50")
@@ -162,12 +232,13 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--cameras", type=int, default=6)
     p.add_argument("--labels", type=int, default=15, help="target elements per sample")
-    p.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    p.add_argument("--modes", nargs="+", default=DEFAULT_MODES, choices=list(MODES))
     p.add_argument("--amp", action="store_true", help="fp16 autocast (CUDA only)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    p.add_argument("--assign-only", action="store_true", help="time only the assignment phase of each mode")
     p.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. model.decoder.layers=3")
     args = p.parse_args()
     if args.threads:
@@ -186,14 +257,16 @@ def main() -> None:
         name = f"{platform.processor() or 'cpu'} ({torch.get_num_threads()} threads)"
     print(f"{args.preset} train step, batch {args.batch} x {args.cameras} cams {args.height}x{args.width}, "
           f"{args.labels} labels/sample, amp {amp}, device {name}")  # fmt: skip
-    results = {}
-    for mode in args.modes:
-        assign_cfg, loss_cfg = MODES[mode]
-        results[mode] = time_mode(model, batch, assign_cfg, loss_cfg, device, amp, args.warmup, args.iters)
-    base = results.get("plain", next(iter(results.values())))["total"]
-    for mode, r in results.items():
-        parts = "  ".join(f"{k} {v * 1e3:7.1f} ms" for k, v in r.items())
-        print(f"{mode:>11}: {parts}  ratio {r['total'] / base:.2f}x")
+    if args.assign_only:
+        results = time_assigners(model, batch, args.modes, device, amp, args.warmup, args.iters)
+        for mode, r in results.items():
+            print(f"{mode:>17}: assign median {r['assign_median'] * 1e3:8.1f} ms  min {r['assign_min'] * 1e3:8.1f} ms")
+    else:
+        results = {mode: time_mode(model, batch, mode, device, amp, args.warmup, args.iters) for mode in args.modes}
+        base = results.get("plain", next(iter(results.values())))["total"]
+        for mode, r in results.items():
+            parts = "  ".join(f"{k} {v * 1e3:7.1f} ms" for k, v in r.items())
+            print(f"{mode:>17}: {parts}  ratio {r['total'] / base:.2f}x  assign share {r['assign'] / r['total']:.0%}")
     if args.out:
         record = {"device": name, "args": vars(args) | {"out": str(args.out)}, "median_s": results}
         args.out.write_text(json.dumps(record, indent=1))

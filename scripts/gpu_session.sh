@@ -5,7 +5,7 @@
 #   bash scripts/gpu_session.sh extras    (with .gpu_extras/ = extras bundle + setup.sh)
 # Logs and JSON go to $OUT (default ./gpu_out); a short table is printed last.
 set -uo pipefail
-phase=${1:?usage: gpu_session.sh kernels|extras|recon|train}
+phase=${1:?usage: gpu_session.sh kernels|extras|recon|train|experiments}
 OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
@@ -29,7 +29,34 @@ case $phase in
     ;;
   train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
     source .gpu_extras/setup.sh
-    run bench_train python scripts/bench_train.py --preset r50 --device cuda --batch 2 --amp --out "$OUT/bench_train.json"
+    run bench_train python scripts/bench_train.py --preset r50 --device cuda --batch 2 --amp --out "$OUT/bench_train.json" \
+        --modes plain plain_before plain_dice mask_aware mask_aware_before
+    # the model imports the warp splat kernel, so it is measured here with both bundles
+    run bench_model python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown --out "$OUT/bench_model.json"
+    run bench_model_nobench python scripts/bench_model.py --preset r50 --device cuda --amp --no-cudnn-benchmark \
+        --out "$OUT/bench_model_nobench.json"
+    ;;
+  experiments)  # both bundles unpacked; Tab. 2 rows on the default world with the demo's tiny-model recipe
+    # The label stores are the ones recon=cpu makes (carry data/labels/<world> from a CPU run, or they
+    # are built here). One probe epoch of the slowest run (mask-aware) sizes the schedule so that the
+    # five runs, trained side by side on the one GPU, finish within BUDGET_S seconds.
+    source .gpu_extras/setup.sh
+    budget=${BUDGET_S:-400}
+    common=(recon=cpu device=cuda data.num_workers=2 train.checkpoint_every=1000 train.resume=false)
+    run probe python scripts/train.py "+exp=[demo,multitrip]" "${common[@]}" train.epochs=1 \
+        train.name=gpu_probe train.log_dir=data/runs/gpu_probe
+    epochs=$(python -c "import json; s = json.load(open('data/runs/gpu_probe/report.json'))['seconds']; \
+print(max(4, min(${MAX_EPOCHS:-60}, int($budget / (2.5 * s)))))")
+    echo "probe epoch ${epochs} epochs"
+    for exp in gt naive_single naive_multi singletrip multitrip; do
+      python scripts/train.py "+exp=[demo,$exp]" "${common[@]}" train.epochs="$epochs" train.name="gpu_$exp" \
+          train.log_dir="data/runs/gpu_$exp" > "$OUT/train_$exp.log" 2>&1 &
+    done
+    wait
+    for exp in gt naive_single naive_multi singletrip multitrip; do
+      mkdir -p "$OUT/runs/$exp" && cp data/runs/gpu_$exp/report.{json,md} "$OUT/runs/$exp/" 2>/dev/null
+      echo "=== $exp"; tail -n 4 "$OUT/train_$exp.log"
+    done
     ;;
   extras)
     source .gpu_extras/setup.sh

@@ -2,34 +2,82 @@
 
     python scripts/make_pseudolabels.py                       # single-trip labels of the default world
     python scripts/make_pseudolabels.py recon.multi_trip=true # multi-trip labels
+    python scripts/make_pseudolabels.py recon=cpu             # the CPU preset (10 cm surfels)
     python scripts/make_pseudolabels.py -m hydra/launcher=joblib labels.num_shards=2 labels.shard=0,1
+    python scripts/make_pseudolabels.py -m +sweep=s1 recon=cpu   # Tab. S1 (conf/sweep/s1.yaml)
+    python scripts/make_pseudolabels.py source=nuscenes nuscenes.dataroot=/data/nuscenes \
+        nuscenes.train_scenes=geo_train.txt nuscenes.val_scenes=geo_val.txt segmenter=mask2former segmenter.model=...
+                                                              # a nuScenes dataset (README, conf/source/nuscenes.yaml)
 
-Every stage is cached under data_root; a rerun resumes. The process that completes the
-store prints the pseudo-labels' Chamfer AP against the GT (full range and observed area).
+Every stage is cached under data_root; a rerun resumes. A new recon.bev_resolution only
+re-renders the BEVs from the stored surfel fields, a new post config only re-runs the
+post-processing. The process that completes the store prints the pseudo-labels' Chamfer
+AP against the GT (full range and observed area) and writes `label_eval.json` into its
+Hydra run directory (atomically; mapping.labels.pipeline.label_eval), with the fields:
+
+    version              1
+    store, world         the label store folder and the world folder
+    mode                 single_trip | multi_trip
+    overrides            the run's Hydra task overrides
+    grid                 the label grid {x_range, y_range, resolution} (m, m/px)
+    ap                   {<split>|all: {full, observed: ChamferApResult.to_dict() (mAP, AP per class and
+                         threshold, num_gt, num_pred, ...), coverage: {n, mean, median, p95, min, max}}}
+    keyframes            {token: {split, group, coverage, post_s, post_cpu_s}}
+    timings              groups {group: {trips, num_keyframes, segment_s, load_s, optimise_s, optimise_steps,
+                         it_per_s, bev_s, bev_per_keyframe_s, post_s, post_cpu_s, total_s, num_surfels,
+                         num_views, peak_memory_mib, device}}, post_per_keyframe_s and
+                         post_cpu_per_keyframe_s {n, mean, median, p95, min, max}, group_total_s (same),
+                         total_s (sum over groups)
+    markdown             the AP tables as printed
+
+Timings are those recorded when each stage ran (a cached stage keeps its first run's
+seconds; segment_s is ~0 for a group whose trips an earlier run had segmented); wall
+clock, except the post_cpu_* process CPU times. `+threads=N` sets torch's CPU threads
+(default 1, as scripts/reconstruct.py). A shard that leaves the store unfinished
+writes no label_eval.json.
 """
+
+from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from engine.recon.config import ReconConfig
 from mapping.configs import register_configs, to_dataclass
+from mapping.data.nuscenes import NuScenesConfig
+from mapping.data.source import SourceConfig
 from mapping.data.synthetic.config import WorldConfig
 from mapping.labels.pipeline import LabelsConfig
 from mapping.labels.post import PostConfig
 from mapping.semantics.segmenters import SegmenterConfig
 
 register_configs()
+LABEL_EVAL_FILE = "label_eval.json"
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    from mapping.data.simulate import resolve_device, simulate_world  # noqa: PLC0415 (heavy imports)
-    from mapping.eval.chamfer_ap import markdown_table  # noqa: PLC0415
-    from mapping.labels.pipeline import evaluate_label_store, make_pseudolabels  # noqa: PLC0415
+def source_config(cfg: DictConfig) -> SourceConfig:
+    """The `source` group (synthetic when a config composed without it)."""
+    return to_dataclass(cfg.source, SourceConfig) if "source" in cfg else SourceConfig()
+
+
+def generate(cfg: DictConfig, out_dir: str | Path | None = None, overrides=()) -> dict | None:
+    """Build (or reuse) the store of cfg and score it; write label_eval.json into out_dir.
+
+    Returns the report, or None for a shard that leaves the store unfinished.
+    """
+    from mapping.data.io import atomic_write_json  # noqa: PLC0415 (heavy imports)
+    from mapping.data.simulate import resolve_device  # noqa: PLC0415
+    from mapping.data.source import open_source  # noqa: PLC0415
+    from mapping.labels.pipeline import label_eval, make_pseudolabels  # noqa: PLC0415
 
     OmegaConf.resolve(cfg)
     device = resolve_device(str(cfg.device))
-    store = simulate_world(to_dataclass(cfg.world, WorldConfig), cfg.data_root, device=device)
+    if device == "cpu":  # warp's CPU kernels are serial; on a shared machine torch's own threads only contend
+        import torch  # noqa: PLC0415
+
+        torch.set_num_threads(int(cfg.get("threads", 1)))
+    store = open_source(source_config(cfg), cfg.data_root, world=to_dataclass(cfg.world, WorldConfig),
+                        nuscenes=to_dataclass(cfg.nuscenes, NuScenesConfig) if "nuscenes" in cfg else None, device=device)
     post = to_dataclass(cfg.post, PostConfig) if "post" in cfg else PostConfig()
     labels = make_pseudolabels(
         store, to_dataclass(cfg.recon, ReconConfig), to_dataclass(cfg.segmenter, SegmenterConfig), post,
@@ -37,11 +85,23 @@ def main(cfg: DictConfig) -> None:
     )
     if labels is None:
         print("shard done; other shards are still running")
-        return
-    ev = evaluate_label_store(labels, store)
-    cov = sorted(ev["coverage"].values())
-    print(f"label store {labels.root}: {len(cov)} keyframes, mean coverage {sum(cov) / max(len(cov), 1):.3f}")
-    print(markdown_table([ev["full"], ev["observed"]]))
+        return None
+    report = label_eval(labels, store, overrides)
+    cov = report["ap"]["all"]["coverage"]
+    print(f"label store {labels.root}: {cov['n']} keyframes, mean coverage {cov['mean']:.3f}")
+    print(report["markdown"])
+    if out_dir is not None:
+        atomic_write_json(Path(out_dir) / LABEL_EVAL_FILE, report)
+        print(f"wrote {Path(out_dir) / LABEL_EVAL_FILE}")
+    return report
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig  # noqa: PLC0415
+
+    hc = HydraConfig.get()
+    generate(cfg, hc.runtime.output_dir, list(hc.overrides.task))
 
 
 if __name__ == "__main__":

@@ -72,9 +72,20 @@ def _check_valid(p: AssignmentProblem, r, capped=True):
         assert not r.o2o_extra
 
 
-@pytest.mark.parametrize("bound", [True, False])
-def test_optimal_against_brute_force(rng, bound):
-    cfg = AssignConfig(**{**EXHAUSTIVE.__dict__, "use_relaxation_bound": bound})
+# the three ways the program left after the fast paths is solved: exact search over the
+# subsets the bound leaves, CP-SAT on what the bound leaves, CP-SAT on the whole program
+SOLVE_PATHS = {
+    "enumerate": ({"enumeration_limit": 64}, SolveStatus.ENUMERATED),
+    "cpsat_pruned": ({"enumeration_limit": 0}, SolveStatus.OPTIMAL),
+    "cpsat_full": ({"use_relaxation_bound": False}, SolveStatus.OPTIMAL),
+}
+
+
+@pytest.mark.parametrize("path", list(SOLVE_PATHS))
+def test_optimal_against_brute_force(rng, path):
+    overrides, last_status = SOLVE_PATHS[path]
+    bound = overrides.get("use_relaxation_bound", True)
+    cfg = AssignConfig(**{**EXHAUSTIVE.__dict__, **overrides})
     statuses = set()
     for _ in range(60):
         q, g = int(rng.integers(1, 5)), int(rng.integers(1, 6))
@@ -93,7 +104,7 @@ def test_optimal_against_brute_force(rng, bound):
             lower = lp.relaxation_bound(p, lp.label_table(o2o, big), sub, cands, big).bound
             assert lower <= round(cost * SCALE)
     # the instances exercise every path
-    assert {SolveStatus.HUNGARIAN, SolveStatus.OPTIMAL} | ({SolveStatus.RELAXATION} if bound else set()) <= statuses
+    assert {SolveStatus.HUNGARIAN, last_status} | ({SolveStatus.RELAXATION} if bound else set()) <= statuses
 
 
 def test_relaxation_proves_optimality_when_it_can(rng):
@@ -242,7 +253,7 @@ def test_end_to_end_fragments_go_to_the_split_prediction(device):
     logits, preds, label_classes, labels = (t.to(dev) for t in (logits, preds, label_classes, labels))
     problem = build_problem(logits, preds, label_classes, labels, subsegments, CostConfig())
     r = assign(problem, AssignConfig())
-    assert r.status in (SolveStatus.RELAXATION, SolveStatus.OPTIMAL)
+    assert r.status in (SolveStatus.RELAXATION, SolveStatus.ENUMERATED, SolveStatus.OPTIMAL)
     assert r.o2m[0] == (0, 1) and r.o2o[1] == 2 and r.o2o[0] == -1
     plain = assign(problem, AssignConfig(mask_aware=False))
     assert plain.status == SolveStatus.HUNGARIAN and plain.o2m == ((),) * 4

@@ -131,11 +131,15 @@ def test_export_pseudo_labels(tmp_path):
         labels[tok] = PseudoLabel(vm, mask, float(mask.mean()))
     store = write_label_store(tmp_path / "labels", "cfg123", labels)
     infos = [_info(t, ego_t=(100.0, 50.0, 0.0)) for t in ("a", "b", "x", "c")]  # "x" has no pseudo-label
-    path = export_pseudo_labels(tmp_path / "out", "train", infos, store, MaptrExportConfig(min_coverage=0.5))
+    with pytest.raises(DataError, match=r"no pseudo-label for 1 of the 4 train samples \(e.g. \['x'\]\).*allow_missing"):
+        export_pseudo_labels(tmp_path / "out", "train", infos, store, MaptrExportConfig(min_coverage=0.5))
+    with pytest.raises(DataError, match="labels none of them"):  # e.g. a store made on the synthetic world
+        export_pseudo_labels(tmp_path / "out", "train", [_info("y")], store, MaptrExportConfig(allow_missing=True))
+    path = export_pseudo_labels(tmp_path / "out", "train", infos, store, MaptrExportConfig(min_coverage=0.5, allow_missing=True))
     assert path.name == "nuscenes_map_infos_temporal_train.pkl"
     out, meta = read_info_file(path)
     assert [i["token"] for i in out] == ["b", "c"]  # order kept, "a" below the coverage, "x" unlabelled
-    assert meta["pseudo_labels"]["config_hash"] == "cfg123"
+    assert meta["pseudo_labels"]["config_hash"] == "cfg123" and meta["pseudo_labels"]["unlabelled"] == 1
     for info in out:
         assert info["pseudo_coverage"] == pytest.approx(labels[info["token"]].coverage)
         assert set(info) >= set(infos[0]) | {"annotation", "pseudo_mask_path"}

@@ -349,6 +349,30 @@ def test_batched_split_matches_reference(device, rng, reclose):
         assert res.num_pieces.tolist() == np.bincount([i for i, _ in ref], minlength=len(pts)).tolist()
 
 
+def test_split_with_a_stack_of_masks_equals_one_split_per_mask(device, rng):
+    # every decoder layer's predictions of every sample in one call: mask_index picks each row's mask
+    dev = torch.device(device)
+    cases = [_random_case(rng, GRID, m=9) for _ in range(3)]
+    masks = torch.from_numpy(np.stack([c[2] for c in cases])).to(dev)
+    order = rng.permutation(27)  # rows of the three cases interleaved
+    pts = torch.from_numpy(np.concatenate([c[0] for c in cases])[order]).to(dev)
+    closed = torch.from_numpy(np.concatenate([c[1] for c in cases])[order]).to(dev)
+    index = torch.from_numpy(np.repeat(np.arange(3), 9)[order]).to(dev)
+    res = split_by_mask(pts, closed, masks, GRID, mask_index=index)
+    pieces = []
+    for row in range(27):
+        one = split_by_mask(pts[row : row + 1], closed[row : row + 1], masks[int(index[row])], GRID)
+        pieces.append(one.points)
+        assert int(res.num_pieces[row]) == len(one.points) and bool(res.uncut[row]) == bool(one.uncut[0])
+    assert res.source.tolist() == np.repeat(np.arange(27), res.num_pieces.cpu().numpy()).tolist()
+    assert (res.num_pieces >= 2).any() and (res.num_pieces == 0).any()  # cut, and fully masked, rows
+    torch.testing.assert_close(res.points, torch.cat(pieces), rtol=0, atol=0)  # same arithmetic per row
+    with pytest.raises(ValueError, match="mask_index"):
+        split_by_mask(pts, closed, masks, GRID, mask_index=torch.full((27,), 3, device=dev))
+    with pytest.raises(ValueError, match="stack"):
+        split_by_mask(pts, closed, masks[0], GRID, mask_index=index)
+
+
 def test_batched_split_float32_gradient_and_empty(device):
     dev = torch.device(device)
     mask = torch.ones(GRID.shape, dtype=torch.bool, device=dev)

@@ -12,16 +12,15 @@ import shapely
 
 pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit extra not installed")
 
-from _nuscenes_fixtures import dense, export_tiny  # noqa: E402
+from _nuscenes_fixtures import export_tiny, gt_gaps  # noqa: E402
 from engine.recon.field import group_trips  # noqa: E402
 from mapping.conventions import BEV, MapClass  # noqa: E402
 from mapping.data.io import DataError, read_array  # noqa: E402
 from mapping.data.lidar import read_frame_lidar  # noqa: E402
 from mapping.data.nuscenes import NuScenesAdapter, NuScenesConfig  # noqa: E402
 from mapping.data.nuscenes_format import matrix_to_quat, pose_matrix, quat_to_matrix, read_scene_list  # noqa: E402
-from mapping.data.nuscenes_map import BOUNDARY_INSET_M  # noqa: E402
 from mapping.data.store import read_trip_json, write_trip_json  # noqa: E402
-from mapping.data.synthetic import gt_in_ego, planar_pose  # noqa: E402
+from mapping.data.synthetic import gt_in_ego  # noqa: E402
 
 # Poses and calibration pass through quaternions and JSON: matrix -> quaternion -> matrix
 # is exact to a few float64 ulps (~1e-15) and JSON floats round-trip exactly.
@@ -104,43 +103,16 @@ def test_lidar_frame_is_nuscenes_like(ex, adapter):
     np.testing.assert_allclose(ego[:, 1], -raw[:, 0] + t[1], atol=LIDAR_ATOL_M)
 
 
-def _far_from(a: list[np.ndarray], b: list[np.ndarray], keep) -> float:
-    """Largest distance from a dense point of a (where keep) to the polylines of b."""
-    if not a:
-        return 0.0
-    pts = np.concatenate([dense(p) for p in a])
-    pts = pts[keep(pts)]
-    if not len(pts):
-        return 0.0
-    if not b:
-        return np.inf
-    lines = shapely.MultiLineString([p for p in b])
-    return float(max(lines.distance(shapely.Point(p)) for p in pts))
-
-
 def test_gt_matches_synthetic(ex, adapter):
-    xmin, ymin, xmax, ymax = ex.location.area
-    edge_margin = 1e-3  # points within this of the mapped area's edge: the world map is cut there, the export is not
     compared = 0
     for s in adapter.samples():
         _, frame = ex.synthetic_frame(s.token)
         truth = gt_in_ego(ex.location, frame.ego_to_world_true)
-        world_from_ego = planar_pose(frame.ego_to_world_true)
-
-        def in_area(pts, inset=edge_margin):
-            w = pts @ world_from_ego[:2, :2].T + world_from_ego[:2, 2]
-            return (w[:, 0] > xmin + inset) & (w[:, 0] < xmax - inset) & (w[:, 1] > ymin + inset) & (w[:, 1] < ymax - inset)
-
-        def away_from_bev_edge(pts, d=BOUNDARY_INSET_M + edge_margin):
-            return ((np.abs(pts[:, 0]) < BEV.x_range[1] - d) & (np.abs(pts[:, 1]) < BEV.y_range[1] - d)) & in_area(pts)
-
-        for cls in MapClass:
-            got = [e.points for e in s.map_ego.of_class(cls)]
-            want = [e.points for e in truth.of_class(cls)]
-            keep = away_from_bev_edge if cls == MapClass.BOUNDARY else in_area
-            assert _far_from(got, want, keep) < GT_ATOL_M, (s.token, cls.name, "adapter element off the synthetic GT")
-            assert _far_from(want, got, keep) < GT_ATOL_M, (s.token, cls.name, "synthetic GT element missing")
-            compared += len(want)
+        gaps, n = gt_gaps(ex, s.token, s.map_ego)
+        for cls, (off, missing) in gaps.items():
+            assert off < GT_ATOL_M, (s.token, cls, "adapter element off the synthetic GT")
+            assert missing < GT_ATOL_M, (s.token, cls, "synthetic GT element missing")
+        compared += n
         for e in s.map_ego.of_class(MapClass.PED_CROSSING):
             assert np.array_equal(e.points[0], e.points[-1]) and shapely.LinearRing(e.points).is_ccw
         areas = lambda vm: sorted(shapely.Polygon(e.points).area for e in vm.of_class(MapClass.PED_CROSSING))  # noqa: E731

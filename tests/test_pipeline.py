@@ -86,6 +86,6 @@ def test_joblib_multirun_over_shards(tmp_path):
     labels = LabelStore.open(stores[0].parent)
     from mapping.data.store import WorldStore
 
-    (world,) = list((tmp_path / "worlds").iterdir())
+    (world,) = [p for p in (tmp_path / "worlds").iterdir() if p.is_dir()]  # not the build lock
     assert set(labels.tokens) == {s.token for s in WorldStore.open(world).samples()}  # both jobs' groups
     assert "label store" in run.stdout  # the job that finished the store scored it

@@ -15,7 +15,7 @@ from engine.recon.config import ReconConfig
 from engine.recon.field import build_surfel_grid
 from engine.recon.model import MASK_CLASS, SurfelModel
 from engine.recon.optimize import make_reconstruction, optimise, save_checkpoint
-from engine.recon.views import cull_view, lidar_targets
+from engine.recon.views import cull_view, cull_view_static, lidar_targets
 from engine.sim.scene import ground_height_at
 from mapping.conventions import BevGrid
 from tests._recon_fixtures import albedo_at, lidar_points, road_class, synth_road
@@ -119,6 +119,12 @@ def test_static_cull_equals_exact(road):
     counts = [len(cull_view(exact.model.xy, road.views, i, CFG.cull_ahead, CFG.cull_behind, CFG.cull_width))
               for i in range(road.views.num_views)]
     assert max(counts) <= static.cull_capacity < max(counts) + 1024
+    idx, valid = cull_view_static(exact.model.xy, road.views, 0, CFG.cull_ahead, CFG.cull_behind, CFG.cull_width,
+                                  static.cull_capacity)
+    assert idx[valid].tolist() == cull_view(exact.model.xy, road.views, 0, CFG.cull_ahead, CFG.cull_behind,
+                                            CFG.cull_width).tolist()
+    # padding repeats no index (CUDA's accumulating index_put handles each index's repeats serially)
+    assert len(torch.unique(idx[~valid])) == int((~valid).sum()) > 0
     for i in (0, 5, 11):  # padding only adds exact zeros: identical on CPU
         assert torch.equal(static.step(i), exact.step(i))
     for k, v in _params(exact).items():

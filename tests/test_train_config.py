@@ -36,8 +36,8 @@ def test_defaults():
 
 @pytest.mark.parametrize(
     "exp,targets,store,tau",
-    [("gt", "gt", None, 0.0), ("naive_single", "pseudo", "/data/labels/single_trip", 0.5),
-     ("naive_multi", "pseudo", "/data/labels/multi_trip", 0.5)],
+    [("gt", "gt", None, 0.0), ("naive_single", "pseudo", "auto", 0.5),
+     ("naive_multi", "pseudo", "auto", 0.5)],
 )  # fmt: skip
 def test_experiments(exp, targets, store, tau):
     data, train, assign, _ = _compose(f"+exp={exp}")

@@ -19,6 +19,7 @@ candidates_per_subsegment: 3  # 0: every label of the class
 max_label_distance_m: 5.0  # .inf in YAML, inf on the command line: no spatial bound
 cap_o2o_of_splittable: true  # false: the reference implementation's uncapped program
 use_relaxation_bound: true  # false: the whole program goes to CP-SAT (slow; for comparison)
+enumeration_limit: 64  # exact search over the subsets the bound leaves (Hungarian completions); 0: CP-SAT
 deterministic_time_limit: 1.0
 time_limit_s: 2.0
 num_threads: 4

@@ -1,13 +1,10 @@
 # @package _global_
-# MapTRv2 trained naively on multi-trip pseudo-labels, tau_m = 50 % (paper Tab. 2).
+# MapTRv2 trained naively on multi-trip pseudo-labels, tau_m = 50 % (paper Tab. 2); the labels are
+# the pipeline's multi-trip store (data.label_store=auto), shared with +exp=multitrip.
+defaults:
+  - /exp/naive_single
+  - _self_
 train:
   name: naive_multi
-data:
-  targets: pseudo
-  label_store: ${data_root}/labels/multi_trip
-  min_coverage: 0.5
-  pv_targets: projected
-assign:
-  mask_aware: false
-  cost:
-    dice_weight: 0.0
+recon:
+  multi_trip: true

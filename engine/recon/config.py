@@ -12,6 +12,9 @@ import dataclasses
 from dataclasses import dataclass, fields
 
 
+_KEYED_WHEN_SET = {"image_width": 0, "crop_top": 0.0}  # field -> its no-op default (ReconConfig.optimisation_dict)
+
+
 @dataclass(frozen=True)
 class ReconConfig:
     # surfel field
@@ -23,6 +26,11 @@ class ReconConfig:
     cull_ahead: float = 50.0  # along the camera's ground-projected optical axis
     cull_behind: float = 1.0  # behind the camera centre (wide lenses see the ground beside them)
     cull_width: float = 40.0  # across, centred on the axis
+    # input images (engine.recon.views.resize_view): resized to image_width pixels wide (aspect kept; 0 = as
+    # stored), then the top crop_top of the rows cut (sky), intrinsics following. The reference: nuScenes
+    # 1600 x 900 -> 800 x 450, top half cut (800 x 225); source=nuscenes sets that (conf/source/nuscenes.yaml).
+    image_width: int = 0
+    crop_top: float = 0.0
     # render near / far planes (metres of camera z; surfels with centre depth outside are not rasterised):
     # the reference's (1, 20) m, the loss mask's range, so the far ground (many tiny surfels per pixel at
     # the horizon, no loss there) costs nothing
@@ -60,6 +68,7 @@ class ReconConfig:
     # BEV render
     bev_alpha_threshold: float = 0.5  # observed where the accumulated opacity exceeds this
     bev_camera_height: float = 50.0  # metres above the ego origin
+    bev_resolution: float = 0.05  # metres per BEV pixel (20 px/m, the reference); the margin stays 4 m
     # segmentation input (applied by the glue in mapping.labels)
     movable_dilation_px: float = 10.0  # movable-object mask growth at reference_width, scaled with the image width
     reference_width: int = 800
@@ -76,7 +85,8 @@ class ReconConfig:
             if isinstance(getattr(self, f.name), list):
                 object.__setattr__(self, f.name, tuple(getattr(self, f.name)))
         positive = ("spacing", "radius", "scale_init", "cull_ahead", "cull_width", "near", "far", "depth_max",
-                    "reference_width", "bev_camera_height", "lidar_max_distance", "group_distance")
+                    "reference_width", "bev_camera_height", "bev_resolution", "lidar_max_distance",
+                    "group_distance")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"recon.{name}: must be > 0, got {getattr(self, name)}")
@@ -100,6 +110,10 @@ class ReconConfig:
             raise ValueError(f"recon.rear_mask_fraction: must be < 1, got {self.rear_mask_fraction}")
         if not self.loss_min_alpha < 1.0:
             raise ValueError(f"recon.loss_min_alpha: must be < 1, got {self.loss_min_alpha}")
+        if isinstance(self.image_width, bool) or not isinstance(self.image_width, int) or self.image_width < 0:
+            raise ValueError(f"recon.image_width: must be an int >= 0 (0 = the stored width), got {self.image_width!r}")
+        if not 0.0 <= self.crop_top < 1.0:
+            raise ValueError(f"recon.crop_top: must be in [0, 1), got {self.crop_top}")
         if not self.bev_alpha_threshold < 1.0:
             raise ValueError(f"recon.bev_alpha_threshold: must be < 1, got {self.bev_alpha_threshold}")
         for name in ("epochs", "checkpoint_every", "log_every", "max_trips"):
@@ -108,6 +122,19 @@ class ReconConfig:
                 raise ValueError(f"recon.{name}: must be an int >= 1, got {v!r}")
 
     def optimisation_dict(self) -> dict:
-        """The fields that change what one group's optimisation computes (keys checkpoints and caches)."""
+        """The fields that change what one group's optimisation computes (keys checkpoints and caches).
+
+        The bev_* fields only change the renders made from the optimised field, so a BEV at
+        another resolution or threshold reuses the optimisation (mapping.labels.reconstruct).
+        """
         skip = {"checkpoint_every", "log_every", "multi_trip", "group_distance", "max_trips", "splits"}
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
+        out = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip and not k.startswith("bev_")}
+        # fields added after caches existed enter the key only when they change something, so those caches stay valid
+        for k, unset in _KEYED_WHEN_SET.items():
+            if out[k] == unset:
+                del out[k]
+        return out
+
+    def render_dict(self) -> dict:
+        """The bev_* fields: what a BEV render of the optimised field depends on besides the pose."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k.startswith("bev_")}

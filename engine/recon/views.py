@@ -4,6 +4,11 @@ A view is one camera image with its road-class segmentation, pinhole intrinsics,
 and exposure group. Everything is preloaded onto the reconstruction device as uint8 so
 a step reads no file and copies nothing from the host.
 
+Input size: resize_view fits one image, its segmentation and intrinsics to the
+reconstruction's input size (recon.image_width, recon.crop_top): pixel centres at
+k + 0.5 (mapping.conventions), so resizing scales K's rows exactly and cutting the top
+rows shifts the principal point up by their number.
+
 Frames: cam_to_world maps the OpenCV camera frame (x right, y down, z forward) into the
 reconstruction's world frame (z up, metres; keep it local: float32 loses millimetres
 kilometres from the origin). The culling box of a view lies on the ground plane: its
@@ -15,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -55,6 +61,43 @@ class ReconViews:
     def camera(self, i: int, near: float, far: float) -> PerspectiveCameras:
         return PerspectiveCameras(self.intrinsics[i : i + 1], self.world_to_cam[i : i + 1], self.width, self.height,
                                   near, far)
+
+
+def _round_half_up(x: float) -> int:
+    return int(np.floor(x + 0.5))
+
+
+def resize_view(image: np.ndarray, seg: np.ndarray, intrinsics: np.ndarray, width: int = 0,
+                crop_top: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One view at the reconstruction's input size: (image, seg, K).
+
+    image (H, W, 3) uint8 is resized to `width` pixels wide (height H * width / W; 0 =
+    unchanged) with area averaging, seg (H, W) uint8 class ids with centre-aligned nearest
+    neighbours; then the top crop_top * height rows are cut (sky); both counts rounded half
+    up. K maps camera rays to the output's pixels.
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    h, w = image.shape[:2]
+    if seg.shape != (h, w) or seg.dtype != np.uint8:
+        raise ValueError(f"seg must be {(h, w)} uint8 to match image, got {seg.shape} {seg.dtype}")
+    k = np.asarray(intrinsics, dtype=np.float64)
+    if k.shape != (3, 3):
+        raise ValueError(f"intrinsics must be (3, 3), got {k.shape}")
+    if width < 0 or not 0.0 <= crop_top < 1.0:
+        raise ValueError(f"width must be >= 0 and crop_top in [0, 1), got width={width}, crop_top={crop_top}")
+    if width and width != w:
+        out_h = max(1, _round_half_up(h * width / w))
+        k = np.diag([width / w, out_h / h, 1.0]) @ k  # exact per-axis scales: edges stay at 0 and W, H
+        shrink = width < w
+        image = cv2.resize(image, (width, out_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        seg = cv2.resize(seg, (width, out_h), interpolation=cv2.INTER_NEAREST_EXACT)
+    cut = _round_half_up(crop_top * image.shape[0])
+    if cut:
+        image, seg = image[cut:], seg[cut:]
+        k = k.copy()
+        k[1, 2] -= cut
+    return np.ascontiguousarray(image), np.ascontiguousarray(seg), k
 
 
 def make_views(images: np.ndarray, segs: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray,
@@ -111,12 +154,19 @@ def cull_view_static(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, 
     """cull_view without the host sync: ((capacity,) int64 indices, (capacity,) bool valid).
 
     The first entries are cull_view's indices in the same order; the rest are padding
-    (index 0, valid False). capacity must be at least the box's surfel count
-    (box_capacity), else surfels are silently dropped.
+    (valid False; entry k holds surfel k mod N). capacity must be at least the box's surfel
+    count (box_capacity), else surfels are silently dropped.
+
+    Padding holds distinct indices, not one repeated index: the gathers' backward on CUDA
+    (index_put with accumulate, sort-based) handles the duplicates of an index serially, and
+    ~10^4-10^5 padding entries on surfel 0 made the step's backward 248 ms instead of 5 ms on
+    an H100 (bench_recon, reference scene). Padded entries get zero opacity (render_inputs) and
+    are masked out of the z terms, so their gradients are zero wherever they land.
     """
     idx = torch.nonzero_static(_box(xy, views, i, ahead, behind, width), size=capacity, fill_value=-1).squeeze(1)
     valid = idx >= 0
-    return idx.clamp_min(0), valid
+    pad = torch.arange(capacity, device=idx.device) % xy.shape[0]
+    return torch.where(valid, idx, pad), valid
 
 
 def box_capacity(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float, width: float,

@@ -24,6 +24,8 @@
   and val overlap geographically). Scenes in
   no list belong to no split; names in a list but not in the dataset are skipped.
 - Multi-trip groups: engine.recon.field.group_trips per map location and split.
+- What label generation and training read is mapping.data.nuscenes_store.NuScenesStore,
+  this adapter behind the DataStore protocol (its locations are these groups).
 """
 
 from __future__ import annotations
@@ -65,13 +67,20 @@ class NuScenesConfig:
     max_lidar_offset_s: float = 0.05
     group_distance_m: float = 20.0  # trips whose trajectories come this close form a multi-trip group
     group_max_trips: int = 50
+    # LiDAR ground flag (mapping.data.lidar.ground_mask, NuScenesStore.ground_lidar): a RANSAC plane through the
+    # returns within ground_band_m of the ego frame's z = 0 (the ground under the rear axle) and ground_range_m
+    # of the ego, then every return within ground_inlier_m of that plane
+    ground_band_m: float = 0.5
+    ground_range_m: float = 30.0
+    ground_inlier_m: float = 0.15
 
     def __post_init__(self) -> None:
         if isinstance(self.cameras, list):
             object.__setattr__(self, "cameras", tuple(self.cameras))
         if self.reference_camera not in self.cameras:
             raise ValueError(f"nuscenes.reference_camera {self.reference_camera!r} is not in nuscenes.cameras {self.cameras}")
-        for name in ("max_camera_offset_s", "max_lidar_offset_s", "group_distance_m"):
+        for name in ("max_camera_offset_s", "max_lidar_offset_s", "group_distance_m", "ground_band_m", "ground_range_m",
+                     "ground_inlier_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"nuscenes.{name} must be > 0, got {getattr(self, name)}")
         if self.group_max_trips < 1:
@@ -275,17 +284,8 @@ class NuScenesAdapter:
 
     def samples(self, split: str | None = None) -> tuple[Sample, ...]:
         """Every keyframe of the split as a Sample with GT in its ego frame."""
-        out = []
-        for trip in self.trips(split):
-            for f in trip.keyframes:
-                world_to_ego = np.linalg.inv(f.ego_to_world)
-                cams = tuple(
-                    Camera(cam.name, cam.intrinsics, world_to_ego @ f.pose_of(cam.name) @ cam.cam_to_ego, cam.width, cam.height)
-                    for cam in trip.cameras if cam.name in f.images
-                )  # fmt: skip
-                gt = self.gt_in_ego(trip.location, f.ego_to_world)
-                out.append(Sample(f.token, trip.token, trip.location, f.timestamp, f.ego_to_world, cams, f.images, gt, f.lidar))
-        return tuple(out)
+        return tuple(keyframe_sample(trip, f, self.gt_in_ego(trip.location, f.ego_to_world))
+                     for trip in self.trips(split) for f in trip.keyframes)
 
     def keyframe_positions(self, scene: str) -> np.ndarray:
         """(K, 3) world positions of the scene's samples (2 Hz: enough to find neighbouring trips,
@@ -310,6 +310,18 @@ class NuScenesAdapter:
 
     def path(self, ref: str) -> Path:
         return self.root / ref
+
+
+def keyframe_sample(trip: Trip, frame: Frame, gt: VectorMap) -> Sample:
+    """A keyframe as a Sample: its cameras moved into the keyframe's ego frame (each image's own ego pose,
+    Frame.pose_of), the trip's location, GT `gt` (in the keyframe's ego frame)."""
+    world_to_ego = np.linalg.inv(frame.ego_to_world)
+    cams = tuple(
+        Camera(cam.name, cam.intrinsics, world_to_ego @ frame.pose_of(cam.name) @ cam.cam_to_ego, cam.width, cam.height)
+        for cam in trip.cameras if cam.name in frame.images
+    )  # fmt: skip
+    return Sample(frame.token, trip.token, trip.location, frame.timestamp, frame.ego_to_world, cams, frame.images, gt,
+                  frame.lidar)
 
 
 class _Channel:

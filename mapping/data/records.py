@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapping.conventions import MAP_CLASS_NAMES, POLYGON_CLASSES
+from mapping.conventions import ELEMENT_CLASS_NAMES, POLYGON_CLASSES
 
 
 def _check_matrix(name: str, value: np.ndarray, shape: tuple[int, ...]) -> None:
@@ -106,12 +106,12 @@ class Trip:
 class MapElement:
     """One vector map element: a polyline, or a closed polygon (first point == last)."""
 
-    cls: int  # mapping.conventions.MapClass
+    cls: int  # mapping.conventions.MapClass, or CENTERLINE_CLASS (3) for a lane centreline
     points: np.ndarray  # (N, 2) metres, float64
 
     def __post_init__(self) -> None:
-        if not 0 <= int(self.cls) < len(MAP_CLASS_NAMES):
-            raise ValueError(f"MapElement.cls must be in [0, {len(MAP_CLASS_NAMES)}), got {self.cls}")
+        if not 0 <= int(self.cls) < len(ELEMENT_CLASS_NAMES):
+            raise ValueError(f"MapElement.cls must be in [0, {len(ELEMENT_CLASS_NAMES)}), got {self.cls}")
         pts = self.points
         if not isinstance(pts, np.ndarray) or pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ValueError(f"MapElement.points must be an (N>=2, 2) array, got {getattr(pts, 'shape', pts)}")

@@ -1,5 +1,8 @@
 """On-disk dataset format (synthetic worlds; the nuScenes adapter yields the same records).
 
+WorldStore reads it; it is one of the two mapping.data.source.DataStore implementations
+(the other: mapping.data.nuscenes_store.NuScenesStore).
+
 Layout under a data root::
 
     worlds/<name>-<hash>/                 one world config; <hash> = config_hash(config)
@@ -25,10 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from mapping.data.io import DataError, atomic_write_json, read_json
+from mapping.data.io import DataError, atomic_write_json, read_array, read_json
 from mapping.data.records import Camera, Frame, Location, MapElement, Sample, Trip, VectorMap
 
 FORMAT_VERSION = 1
+LIDAR_GROUND_COLUMN = 4  # LIDAR/<frame>.npy: x y z intensity is_ground
 
 
 def _field(d: dict, key: str, where: str) -> Any:
@@ -213,3 +217,17 @@ class WorldStore:
 
     def path(self, ref: str) -> Path:
         return self.root / ref
+
+    @property
+    def name(self) -> str:
+        """Names this world's caches (segmentations, reconstructions, labels): the folder name, <name>-<hash>."""
+        return self.root.name
+
+    def ground_lidar(self, frame: Frame) -> np.ndarray:
+        """(Q, 3) float64 ego-frame LiDAR returns of the ground (the simulator's is_ground column)."""
+        if frame.lidar is None:
+            raise DataError(f"frame {frame.token} has no LiDAR")
+        scan = read_array(self.path(frame.lidar), ndim=2)
+        if scan.shape[1] <= LIDAR_GROUND_COLUMN:
+            raise DataError(f"{self.path(frame.lidar)}: expected (P, 5) x y z intensity is_ground, got {scan.shape}")
+        return scan[scan[:, LIDAR_GROUND_COLUMN] > 0.5, :3].astype(np.float64)

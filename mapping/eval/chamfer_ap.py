@@ -38,7 +38,9 @@ import numpy as np
 import shapely
 from scipy.spatial.distance import cdist
 
-from mapping.conventions import EVAL_RESAMPLE_POINTS, EVAL_THRESHOLDS_M, MAP_CLASS_NAMES
+from mapping.conventions import (
+    CENTERLINE_CLASS, ELEMENT_CLASS_NAMES, EVAL_RESAMPLE_POINTS, EVAL_THRESHOLDS_M, MAP_CLASS_NAMES,
+)  # fmt: skip
 from mapping.data.records import MapElement, VectorMap
 from mapping.geometry import BevMask, resample_polyline
 
@@ -49,13 +51,13 @@ MAPTR_BUFFER_M = 2.0  # MapTR's custom_polyline_score(linewidth=2.): the candida
 class ScoredElement:
     """A predicted map element with its confidence."""
 
-    cls: int  # mapping.conventions.MapClass
+    cls: int  # mapping.conventions.MapClass, or CENTERLINE_CLASS
     points: np.ndarray  # (N >= 2, 2) ego-frame metres; polygons closed (first == last)
     score: float
 
     def __post_init__(self) -> None:
-        if not 0 <= int(self.cls) < len(MAP_CLASS_NAMES):
-            raise ValueError(f"ScoredElement.cls must be in [0, {len(MAP_CLASS_NAMES)}), got {self.cls}")
+        if not 0 <= int(self.cls) < len(ELEMENT_CLASS_NAMES):
+            raise ValueError(f"ScoredElement.cls must be in [0, {len(ELEMENT_CLASS_NAMES)}), got {self.cls}")
         pts = self.points
         if not isinstance(pts, np.ndarray) or pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ValueError(f"ScoredElement.points must be an (N>=2, 2) array, got {getattr(pts, 'shape', pts)}")
@@ -228,6 +230,15 @@ def _resampled(points_list: Sequence[np.ndarray], num_points: int) -> np.ndarray
     return np.stack([resample_polyline(p, num_points) for p in points_list])
 
 
+def _default_class_names(ground_truth: Mapping, predictions: Mapping) -> tuple[str, ...]:
+    """The map classes; with the centerline class when any element carries it."""
+    for elements in (*ground_truth.values(), *predictions.values()):
+        elements = elements.elements if isinstance(elements, VectorMap) else elements
+        if any(int(e.cls) == CENTERLINE_CLASS for e in elements):
+            return ELEMENT_CLASS_NAMES
+    return MAP_CLASS_NAMES
+
+
 def _check_tokens(predictions: Mapping, ground_truth: Mapping, missing: str) -> None:
     extra = sorted(set(predictions) - set(ground_truth))
     if extra:
@@ -251,16 +262,19 @@ def evaluate_chamfer_ap(
     reclose_cut_polygons: bool = True,
     thresholds: Sequence[float] = EVAL_THRESHOLDS_M,
     num_points: int = EVAL_RESAMPLE_POINTS,
-    class_names: Sequence[str] = MAP_CLASS_NAMES,
+    class_names: Sequence[str] | None = None,
     buffer_filter: bool = True,
     missing: str = "error",
+    class_ids: Sequence[int] | None = None,
 ) -> ChamferApResult:
     """Chamfer AP of predictions against GT, both keyed by sample token.
 
     masks=None scores the full range; with masks (one per GT token) the GT is restricted
     to the observed area (mapping.eval.observed), and so are the predictions if
     mask_predictions. missing='empty' scores GT tokens without predictions as empty
-    samples instead of raising.
+    samples instead of raising. class_names=None: the three map classes, plus
+    "centerline" when any GT or prediction has CENTERLINE_CLASS; class_ids are the
+    element classes scored under those names (default 0 .. len(class_names) - 1).
     """
     from mapping.eval.observed import mask_elements, mask_scored_elements  # noqa: PLC0415 (avoids a cycle)
 
@@ -270,6 +284,11 @@ def evaluate_chamfer_ap(
         lacking = [t for t in tokens if t not in masks]
         if lacking:
             raise ValueError(f"observed-area evaluation needs a mask for every token; missing for {lacking[:3]}")
+    if class_names is None:
+        class_names = _default_class_names(ground_truth, predictions)
+    class_ids = tuple(range(len(class_names))) if class_ids is None else tuple(int(c) for c in class_ids)
+    if len(class_ids) != len(class_names):
+        raise ValueError(f"class_ids must name one class per class_names entry ({len(class_names)}), got {class_ids}")
     num_classes = len(class_names)
     per_class_scores: list[list[np.ndarray]] = [[] for _ in range(num_classes)]
     per_class_tp: list[list[np.ndarray]] = [[] for _ in range(num_classes)]
@@ -282,9 +301,9 @@ def evaluate_chamfer_ap(
             gts = mask_elements(gts, masks[token], reclose_cut_polygons=reclose_cut_polygons)
             if mask_predictions:
                 preds = mask_scored_elements(preds, masks[token], reclose_cut_polygons=reclose_cut_polygons)
-        for c in range(num_classes):
-            gt_pts = _resampled([g.points for g in gts if int(g.cls) == c], num_points)
-            cls_preds = [p for p in preds if int(p.cls) == c]
+        for c, cid in enumerate(class_ids):
+            gt_pts = _resampled([g.points for g in gts if int(g.cls) == cid], num_points)
+            cls_preds = [p for p in preds if int(p.cls) == cid]
             pred_pts = _resampled([p.points for p in cls_preds], num_points)
             scores = np.array([float(p.score) for p in cls_preds], dtype=np.float64)
             num_gt[c] += len(gt_pts)

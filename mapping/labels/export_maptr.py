@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import io
+import logging
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +47,7 @@ from mapping.geometry import crop_vector_map
 from mapping.labels.post import PseudoLabel
 from mapping.labels.store import LabelStore
 
+log = logging.getLogger(__name__)
 MASK_DIR = "pseudo_masks"
 CAN_BUS_DIMS = 18
 
@@ -54,7 +56,7 @@ CAN_BUS_DIMS = 18
 class MaptrExportConfig:
     """Hydra group `maptr` (scripts/export_maptr.py)."""
 
-    label_store: str = ""  # pseudo-label store folder of the train split (mapping.labels.store)
+    label_store: str = ""  # pseudo-label store folder of the train split (mapping.labels.store); scripts: or "auto"
     out_dir: str = ""  # where the info files and pseudo_masks/ go
     point_cloud_range: tuple[float, ...] = (-15.0, -30.0, -2.0, 15.0, 30.0, 2.0)  # MapTRv2's nuScenes range
     canvas_resolution: float = 0.05  # m per mask pixel: a 1200 x 600 canvas, the pseudo-labels' own resolution
@@ -62,6 +64,9 @@ class MaptrExportConfig:
     info_prefix: str = "nuscenes"  # <prefix>_map_infos_temporal_<split>.pkl, MapTRv2's naming
     data_prefix: str = "./data/nuscenes"  # prepended to dataroot-relative file names, MapTR's layout
     max_sweeps: int = 10
+    # samples to export without a pseudo-label (a store made for other scenes or splits, or on other data):
+    # an error unless allowed, then a warning; a store holding none of them is always an error
+    allow_missing: bool = False
 
     def __post_init__(self) -> None:
         if len(self.point_cloud_range) != 6:
@@ -204,10 +209,14 @@ def export_pseudo_labels(
 ) -> Path:
     """Write <prefix>_map_infos_temporal_<split>.pkl with pseudo-label annotations and their masks.
 
-    infos: base info dicts (maptr_infos, or read_info_file of MapTR's own converter output);
-    samples without a pseudo-label or below cfg.min_coverage are left out, order kept.
+    infos: base info dicts (maptr_infos, or read_info_file of MapTR's own converter output), keyed
+    like the store by nuScenes sample tokens (a store made with source=nuscenes); samples below
+    cfg.min_coverage are left out, order kept. Samples without a pseudo-label: DataError, unless
+    cfg.allow_missing (then left out with a warning); DataError when the store labels none of them.
     """  # fmt: skip
     out_dir = Path(out_dir)
+    infos = list(infos)
+    _check_tokens(infos, labels, split, cfg.allow_missing)
     kept = []
     for info in infos:
         tok = info.get("token")
@@ -219,10 +228,26 @@ def export_pseudo_labels(
         kept.append(new)
     meta = {"version": "v1.0-trainval", **(metadata or {})}
     meta["pseudo_labels"] = {"store": str(labels.root), "config_hash": labels.config_hash, "min_coverage": cfg.min_coverage,
-                             "canvas_resolution": cfg.canvas_resolution, "point_cloud_range": list(cfg.point_cloud_range)}  # fmt: skip
+                             "canvas_resolution": cfg.canvas_resolution, "point_cloud_range": list(cfg.point_cloud_range),
+                             "samples": len(infos), "unlabelled": sum(i.get("token") not in labels for i in infos)}  # fmt: skip
     path = out_dir / cfg.info_name(split)
     write_info_file(path, kept, meta)
     return path
+
+
+def _check_tokens(infos: list[dict], labels: LabelStore, split: str, allow_missing: bool) -> None:
+    missing = [i.get("token") for i in infos if i.get("token") not in labels]
+    if not missing:
+        return
+    what = f"{labels.root}: no pseudo-label for {len(missing)} of the {len(infos)} {split} samples (e.g. {missing[:3]})"
+    if len(missing) == len(infos):
+        raise DataError(f"{what}: the store labels none of them. Its keys are the sample tokens of the data it was "
+                        "made from: make it from this dataset (scripts/make_pseudolabels.py source=nuscenes with the "
+                        "same nuscenes.* settings)")
+    if not allow_missing:
+        raise DataError(f"{what}; make labels for the split's every scene (recon.splits, all labels.shard jobs), or "
+                        "pass maptr.allow_missing=true to export the labelled ones")
+    log.warning("%s: left out (maptr.allow_missing)", what)
 
 
 # ----------------------------------------------------------------------------- base infos from the devkit

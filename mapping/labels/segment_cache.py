@@ -39,7 +39,7 @@ def _remap_key(cfg: ReconConfig) -> dict:
 
 def segmentation_root(store: WorldStore, seg_cfg: SegmenterConfig, recon_cfg: ReconConfig, data_root) -> Path:
     key = {"version": SEG_CACHE_VERSION, "segmenter": dataclasses.asdict(seg_cfg), "remap": _remap_key(recon_cfg)}
-    return Path(data_root) / "segmentations" / store.root.name / f"{seg_cfg.kind}-{config_hash(key)}"
+    return Path(data_root) / "segmentations" / store.name / f"{seg_cfg.kind}-{config_hash(key)}"
 
 
 def remap_params(cfg: ReconConfig, camera: str, width: int) -> tuple[int, float]:
@@ -54,7 +54,8 @@ def segment_image(store: WorldStore, trip: Trip, frame, camera, segmenter, cfg: 
     rgb = read_image(store.path(frame.images[name]), rgb=True)
     label = read_image(store.path(frame.labels[name]), rgb=False) if name in frame.labels else None
     depth = read_depth(store.path(frame.depths[name])) if name in frame.depths else None
-    request = SegmentRequest(rgb, f"{frame.token}/{name}", label, depth, night=trip.time_of_day == "night")
+    request = SegmentRequest(rgb, f"{frame.token}/{name}", label, depth, night=trip.time_of_day == "night",
+                             image_path=frame.images[name])
     dilation, bottom = remap_params(cfg, name, rgb.shape[1])
     return remap_to_road(segmenter.segment(request), dilation, bottom)
 
@@ -68,6 +69,8 @@ def segment_trip(store: WorldStore, trip: Trip, seg_cfg: SegmenterConfig, recon_
     with atomic_directory(final) as tmp:
         for frame in trip.frames:
             for cam in trip.cameras:
+                if cam.name not in frame.images:  # nuScenes sweeps: no image of this camera close enough in time
+                    continue
                 write_image(tmp / cam.name / f"{frame.token}.png", segment_image(store, trip, frame, cam, segmenter,
                                                                                  recon_cfg))
     return final

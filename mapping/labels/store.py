@@ -4,7 +4,8 @@ Layout of a store folder::
 
     index.json        written last: {"version", "config_hash", "grid", "samples": {token: {"coverage", "file"}}}
     <token>.npz       one keyframe's PseudoLabel (mapping.labels.post):
-                        classes (M,) int64 MapClass, lengths (M,) int64 points per element,
+                        classes (M,) int64 MapClass (CENTERLINE_CLASS in a centerline store,
+                        mapping.labels.centerline), lengths (M,) int64 points per element,
                         points (sum lengths, 2) float64 ego-frame metres (x forward, y left),
                         mask (H, W) bool observed on the grid of index.json (pseudo_label_grid(), 1200 x 600,
                         rows along -x, columns along -y as mapping.conventions), coverage () float64
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.conventions import MAP_CLASS_NAMES, BevGrid, pseudo_label_grid
+from mapping.conventions import ELEMENT_CLASS_NAMES, BevGrid, pseudo_label_grid
 from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json, read_json
 from mapping.data.records import MapElement, VectorMap
 from mapping.labels.post import PseudoLabel
@@ -131,9 +132,9 @@ def read_label(path: str | Path, grid: BevGrid | None = None) -> PseudoLabel:
     if points.shape[1:] != (2,) or int(lengths.sum()) != len(points) or (lengths < 2).any():
         total = int(lengths.sum())
         raise DataError(f"{where}: field 'points' {points.shape} does not hold 'lengths' (each >= 2, sum {total})")
-    if len(classes) and (classes.min() < 0 or classes.max() >= len(MAP_CLASS_NAMES)):
+    if len(classes) and (classes.min() < 0 or classes.max() >= len(ELEMENT_CLASS_NAMES)):
         got = sorted(set(classes.tolist()))
-        raise DataError(f"{where}: field 'classes' must lie in 0..{len(MAP_CLASS_NAMES) - 1}, got {got}")
+        raise DataError(f"{where}: field 'classes' must lie in 0..{len(ELEMENT_CLASS_NAMES) - 1}, got {got}")
     if not np.isfinite(points).all():
         raise DataError(f"{where}: field 'points' has non-finite values")
     if mask.shape != grid.shape:

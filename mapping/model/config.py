@@ -136,6 +136,7 @@ class ModelConfig:
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # ImageNet, as torchvision weights expect
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
     seg_channels: int = 0  # hidden channels of the BEV/PV seg heads; 0: the input's channels
+    num_classes: int = 3  # decoder class head: the 3 map classes, 4 with lane centrelines (data.centerlines)
 
     def __post_init__(self) -> None:
         for name in ("image_mean", "image_std"):
@@ -143,6 +144,7 @@ class ModelConfig:
             _check(len(getattr(self, name)) == 3, f"model.{name} must have 3 values, got {getattr(self, name)}")
         _check(all(s > 0 for s in self.image_std), f"model.image_std must be > 0, got {self.image_std}")
         _check(self.seg_channels >= 0, f"model.seg_channels must be >= 0, got {self.seg_channels}")
+        _check(self.num_classes in (3, 4), f"model.num_classes must be 3 (or 4: centrelines), got {self.num_classes}")
         _check(
             self.view.channels == self.decoder.embed_dims,
             f"model.view.channels ({self.view.channels}) must equal model.decoder.embed_dims "

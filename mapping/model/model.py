@@ -13,7 +13,8 @@ normalize_points(x, y) of the ego frame; BEV seg logits on the model BEV grid (r
 along -x, columns along -y, mapping.conventions); PV seg and depth logits per camera at
 the feature stride, on the padded image (h = ceil(H / size_divisor) * size_divisor /
 feature_stride, likewise w). Map class channels are in MapClass order (divider,
-ped_crossing, boundary) for the class logits and both segmentations.
+ped_crossing, boundary) for the class logits and both segmentations; with cfg.num_classes = 4
+the class logits have a fourth channel, CENTERLINE_CLASS (the segmentations stay 3 classes).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ NUM_MAP_CLASSES = len(MAP_CLASS_NAMES)
 class MapOutputs:
     """What one forward pass predicts; every tensor field holds logits unless named otherwise."""
 
-    cls_logits: torch.Tensor  # (layers, B, Q, 3) per decoder layer, sigmoid / focal style
+    cls_logits: torch.Tensor  # (layers, B, Q, C) per decoder layer, sigmoid / focal style; C = cfg.num_classes
     points: torch.Tensor  # (layers, B, Q, L, 2) normalised (u along x, v along y) in [0, 1]
     bev_seg: torch.Tensor  # (B, 3, Hb, Wb) on bev_grid
     pv_seg: torch.Tensor  # (B, N, 3, h, w) per camera at feature_stride
@@ -89,7 +90,7 @@ class MapModel(nn.Module):
         )
         self.bev_seg_head = SegHead(v.channels, NUM_MAP_CLASSES, cfg.seg_channels)
         self.pv_seg_head = SegHead(cfg.neck.channels, NUM_MAP_CLASSES, cfg.seg_channels)
-        self.decoder = MapDecoder(cfg.decoder, NUM_MAP_CLASSES)
+        self.decoder = MapDecoder(cfg.decoder, cfg.num_classes)
         self.register_buffer("image_mean", torch.tensor(cfg.image_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(cfg.image_std).view(1, 3, 1, 1), persistent=False)
 

@@ -23,8 +23,11 @@ Solution, exact over the candidate set (mapping.train.assign_solver):
    its own (one more Hungarian solve). When its optimum is a hybrid solution it is the
    optimum; otherwise its dual fixes to 0 every variable whose reduced cost exceeds
    the gap to the best known solution.
-4. CP-SAT (one worker, fixed seed, deterministic time limit, the best known solution as
-   hint) on the variables left: typically a few dozen instead of Q x G + subsets.
+4. What the bound leaves is usually a handful of candidate subsets: an exact search over
+   their disjoint combinations, each completed by the Hungarian algorithm and pruned by
+   bound + reduced costs (assign_solver.enumerate_subsets), up to enumeration_limit
+   completions; past it, CP-SAT (one worker, fixed seed, deterministic time limit, the
+   best known solution as hint) on the variables left.
 
 cap_o2o_of_splittable=False reproduces the reference implementation's program, where a
 prediction that can split may also take any number of one-to-one labels (its extra
@@ -33,7 +36,7 @@ matches are reported in AssignmentResult.o2o_extra); step 3 does not apply there
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -59,6 +62,7 @@ class AssignConfig:
     max_label_distance_m: float = 5.0  # overlap_distance bound; .inf: no spatial bound
     cap_o2o_of_splittable: bool = True  # paper: x_i + y_i <= 1 for every prediction
     use_relaxation_bound: bool = True  # step 3 (exact); False: the whole program goes to CP-SAT
+    enumeration_limit: int = 64  # step 4 by exact search up to this many Hungarian completions; 0: always CP-SAT
     deterministic_time_limit: float = 1.0  # CP-SAT deterministic seconds (reproducible)
     time_limit_s: float = 2.0  # CP-SAT wall-clock safety net
     num_threads: int = 4  # samples solved concurrently by assign_batch
@@ -74,6 +78,8 @@ class AssignConfig:
             raise ValueError(f"assign.max_label_distance_m must be > 0, got {self.max_label_distance_m}")
         if not (self.deterministic_time_limit > 0 and self.time_limit_s > 0):
             raise ValueError("assign.deterministic_time_limit and assign.time_limit_s must be > 0")
+        if self.enumeration_limit < 0:
+            raise ValueError(f"assign.enumeration_limit must be >= 0, got {self.enumeration_limit}")
         if self.num_threads < 1:
             raise ValueError(f"assign.num_threads must be >= 1, got {self.num_threads}")
 
@@ -145,6 +151,12 @@ def _result(problem: AssignmentProblem, sol: Solution, status: SolveStatus, cand
 
 def assign(problem: AssignmentProblem, cfg: AssignConfig) -> AssignmentResult:
     """Optimal assignment of one sample and decoder layer (see the module docstring)."""
+    out = _solve_or_defer(problem, cfg)
+    return out() if callable(out) else out
+
+
+def _solve_or_defer(problem: AssignmentProblem, cfg: AssignConfig) -> AssignmentResult | Callable[[], AssignmentResult]:
+    """Steps 1-3 and the exact search; what is left for CP-SAT comes back as a call to make."""
     q, g = problem.o2o_cost.shape
     if g == 0:
         return AssignmentResult(np.full(q, -1, dtype=np.int64), ((),) * q, (), (), 0.0, SolveStatus.EMPTY)
@@ -157,12 +169,16 @@ def assign(problem: AssignmentProblem, cfg: AssignConfig) -> AssignmentResult:
     if len(cands.pred) == 0:
         return _result(problem, hung, SolveStatus.HUNGARIAN, cands)
     limits = (cfg.deterministic_time_limit, cfg.time_limit_s)
+
+    def cpsat(keep_x, keep_y, hint, capped):
+        args = (problem, table, cands, keep_x, keep_y, hint, capped, *limits)
+        return lambda: _result(problem, *lp.solve_cpsat(*args), cands)
+
+    everything = np.ones(table.shape, dtype=bool), np.ones(len(cands.pred), dtype=bool)
     if not cfg.cap_o2o_of_splittable:  # the reference's program: no bound applies, everything to CP-SAT
-        keep_x, keep_y = np.ones(table.shape, dtype=bool), np.ones(len(cands.pred), dtype=bool)
-        return _result(problem, *lp.solve_cpsat(problem, table, cands, keep_x, keep_y, hung, False, *limits), cands)
+        return cpsat(*everything, hung, False)
     if not cfg.use_relaxation_bound:
-        keep_x, keep_y = np.ones(table.shape, dtype=bool), np.ones(len(cands.pred), dtype=bool)
-        return _result(problem, *lp.solve_cpsat(problem, table, cands, keep_x, keep_y, hung, True, *limits), cands)
+        return cpsat(*everything, hung, True)
     relax = lp.relaxation_bound(problem, table, sub, cands, big)
     if relax.solution is not None:
         return _result(problem, relax.solution, SolveStatus.RELAXATION, cands)
@@ -173,26 +189,38 @@ def assign(problem: AssignmentProblem, cfg: AssignConfig) -> AssignmentResult:
         return _result(problem, hint, SolveStatus.RELAXATION, cands)
     # reduced costs under the relaxation's dual are >= 0; a variable above the gap is 0 in every optimum
     reduced_x = table - relax.u[None, :] - relax.v[:, None]
-    reduced_y = cands.cost - relax.u[cands.pred] - np.array([relax.v[list(js)].sum() for js in cands.labels])
+    reduced_y = lp.reduced_subset_costs(cands, relax)
     assert reduced_x.min() >= 0 and reduced_y.min() >= 0, "relaxation dual infeasible for the hybrid program"
-    keep_x, keep_y = reduced_x <= gap, reduced_y <= gap
-    return _result(problem, *lp.solve_cpsat(problem, table, cands, keep_x, keep_y, hint, True, *limits), cands)
+    if cfg.enumeration_limit > 0:
+        found = lp.enumerate_subsets(table, cands, reduced_y, relax.bound, hint, upper, cfg.enumeration_limit)
+        if found is not None:
+            return _result(problem, found, SolveStatus.ENUMERATED, cands)
+    return cpsat(reduced_x <= gap, reduced_y <= gap, hint, True)
 
 
 def assign_batch(
     problems: Sequence[AssignmentProblem], cfg: AssignConfig, executor: ThreadPoolExecutor | None = None
 ) -> list[AssignmentResult]:
-    """assign() for every (sample, decoder layer) problem, concurrently; results in input order.
+    """assign() for every (sample, decoder layer) problem; results in input order.
 
-    CP-SAT releases the GIL while solving; each solve is single-threaded and seeded, so the
-    results do not depend on scheduling.
+    The host steps (numpy, scipy: they hold the GIL) run one problem after the other; the
+    CP-SAT solves left over run concurrently on the executor (or a pool of
+    cfg.num_threads), since CP-SAT releases the GIL while solving. Each solve is
+    single-threaded and seeded, so the results do not depend on scheduling.
     """
-    if executor is not None:
-        return list(executor.map(lambda p: assign(p, cfg), problems))
-    if cfg.num_threads == 1 or len(problems) <= 1:
-        return [assign(p, cfg) for p in problems]
-    with ThreadPoolExecutor(max_workers=cfg.num_threads) as pool:
-        return list(pool.map(lambda p: assign(p, cfg), problems))
+    out = [_solve_or_defer(p, cfg) for p in problems]
+    pending = [k for k, r in enumerate(out) if callable(r)]
+    if len(pending) > 1 and (executor is not None or cfg.num_threads > 1):
+        if executor is None:
+            with ThreadPoolExecutor(max_workers=cfg.num_threads) as pool:
+                solved = list(pool.map(lambda k: out[k](), pending))
+        else:
+            solved = list(executor.map(lambda k: out[k](), pending))
+    else:
+        solved = [out[k]() for k in pending]
+    for k, r in zip(pending, solved):
+        out[k] = r
+    return out
 
 
 register_group("assign", "mapping.train.assign:AssignConfig")

@@ -14,7 +14,9 @@ dual of the hybrid LP with u'_i = u_i + sum of u over i's subsegment columns. Wh
 solution is itself a hybrid solution (each prediction's subsegments take all of a
 candidate set or nothing, and such a prediction has no one-to-one label) it is optimal;
 otherwise every variable whose reduced cost under (u', v) exceeds UB - opt(R) is fixed
-to 0 and CP-SAT solves what is left, hinted with the best known solution.
+to 0. What is left is solved exactly by enumerate_subsets (combinations of the kept
+subsets, each completed by the Hungarian algorithm) or, when that would take too many
+completions, by CP-SAT hinted with the best known solution.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class SolveStatus(str, enum.Enum):
     EMPTY = "empty"  # no labels
     HUNGARIAN = "hungarian"  # one-to-one only (no candidate subset, or plain mode): Hungarian optimum
     RELAXATION = "relaxation"  # a hybrid solution matches the relaxation's bound, hence optimal
+    ENUMERATED = "enumerated"  # every combination of the subsets the bound leaves was completed: optimal
     OPTIMAL = "optimal"  # CP-SAT proved optimality
     FEASIBLE = "feasible"  # CP-SAT stopped at a limit with a solution at least as good as the hint
     FALLBACK = "fallback"  # CP-SAT returned no solution: the best known one (the hint)
@@ -65,38 +68,59 @@ def subsegment_starts(problem: AssignmentProblem) -> tuple[np.ndarray, np.ndarra
 def candidate_subsets(
     problem: AssignmentProblem, sub_cost: np.ndarray, max_size: int, per_subsegment: int, radius: float
 ) -> Candidates:
-    """Bounded one-to-many candidates with their optimal local matching (see assign's docstring)."""
+    """Bounded one-to-many candidates with their optimal local matching (see assign's docstring).
+
+    Ordered by prediction, class, then label set (lexicographic); vectorised over the
+    predictions with the same number of subsegments.
+    """
     counts, starts = subsegment_starts(problem)
+    found = [_size_candidates(problem, sub_cost, np.flatnonzero(counts == k), starts, k, per_subsegment, radius)
+             for k in range(2, max_size + 1)]  # fmt: skip
+    found = [f for f in found if f is not None]
+    if not found:
+        return Candidates.none()
+    pred, cost = np.concatenate([f[0] for f in found]), np.concatenate([f[2] for f in found])
+    labels = [tuple(int(j) for j in row) for f in found for row in f[1]]
+    order = np.argsort(pred, kind="stable")  # each size group is in (prediction, class, set) order already
+    return Candidates(pred[order].astype(np.int64), tuple(labels[n] for n in order), cost[order].astype(np.int64))
+
+
+def _size_candidates(problem, sub_cost, preds, starts, k, per_subsegment, radius):
+    """(pred (N,), labels by subsegment (N, k), cost (N,)) of the predictions `preds` with k subsegments, or None."""
     classes = problem.label_classes
-    preds, labels, costs = [], [], []
-    for i in np.flatnonzero((counts >= 2) & (counts <= max_size)):
-        k = int(counts[i])
-        rows = np.arange(starts[i], starts[i] + k)
-        dist = problem.sub_distance[rows]
-        perms = np.array(list(itertools.permutations(range(k))))  # perms[p, s]: position matched to subsegment s
-        for c in np.unique(classes):
-            of_class = np.flatnonzero(classes == c)
-            if len(of_class) < k:
-                continue
-            lists = []
-            for s in range(k):
-                near = of_class[np.argsort(dist[s, of_class], kind="stable")]
-                near = near[dist[s, near] <= radius]
-                lists.append(near[:per_subsegment] if per_subsegment else near)
-            sets = sorted({tuple(sorted(t)) for t in itertools.product(*lists) if len(set(t)) == k})
-            if not sets:
-                continue
-            js = np.array(sets)  # (n, k)
-            local = sub_cost[rows][:, js]  # (k, n, k): [subsegment, set, position]
-            total = local[np.arange(k)[None, None, :], np.arange(len(js))[:, None, None], perms[None]].sum(-1)
-            best = total.argmin(1)
-            for n, p in enumerate(best):
-                ordered = js[n, perms[p]]  # label of subsegment s
-                if np.all(dist[np.arange(k), ordered] <= radius):
-                    preds.append(int(i))
-                    labels.append(tuple(int(j) for j in ordered))
-                    costs.append(int(total[n, p]))
-    return Candidates(np.array(preds, dtype=np.int64), tuple(labels), np.array(costs, dtype=np.int64))
+    if len(preds) == 0 or len(classes) < k:
+        return None
+    rows = starts[preds][:, None] + np.arange(k)  # (n, k) subsegment rows
+    kinds = np.unique(classes)
+    same = classes[None, :] == kinds[:, None]  # (C, G)
+    dist = np.where(same[None, None], problem.sub_distance[rows][:, :, None, :], np.inf)  # (n, k, C, G)
+    width = min(per_subsegment or len(classes), len(classes))
+    near = np.argsort(dist, axis=3, kind="stable")[..., :width]  # each subsegment's nearest labels of each class
+    ok = np.take_along_axis(same[None, None], near, 3) & (np.take_along_axis(dist, near, 3) <= radius)
+    # every way of taking one listed label per subsegment, chunked so that n x C x width^k stays bounded
+    picks = np.array(list(itertools.product(range(width), repeat=k)))  # (T, k)
+    perms = np.array(list(itertools.permutations(range(k))))  # perms[p, s]: set position matched to subsegment s
+    step = max(1, 4_000_000 // (len(picks) * k * len(kinds)))
+    out = []
+    for lo in range(0, len(preds), step):
+        sl = slice(lo, lo + step)
+        lab = near[sl][:, np.arange(k), :, picks]  # (T, k, n, C)... reordered below
+        valid = ok[sl][:, np.arange(k), :, picks]
+        lab, valid = lab.transpose(2, 3, 0, 1), valid.transpose(2, 3, 0, 1).all(-1)  # (n, C, T, k), (n, C, T)
+        lab = np.sort(lab, axis=-1)
+        valid &= np.all(lab[..., 1:] != lab[..., :-1], axis=-1)  # k distinct labels
+        who, cls, t = np.nonzero(valid)
+        if len(who):
+            out.append(np.unique(np.concatenate([(who + lo)[:, None], cls[:, None], lab[who, cls, t]], 1), axis=0))
+    if not out:
+        return None
+    uniq = np.concatenate(out)  # rows (prediction, class, sorted set), lexicographic
+    r, js = rows[uniq[:, 0]], uniq[:, 2:]
+    total = sub_cost[r[:, None, :], js[:, perms]].sum(-1)  # (N, k!) local matching cost of each permutation
+    best = total.argmin(1)
+    ordered = js[np.arange(len(js))[:, None], perms[best]]  # label of subsegment s
+    keep = np.all(problem.sub_distance[r, ordered] <= radius, axis=1)
+    return preds[uniq[keep, 0]], ordered[keep], total[keep, best[keep]]
 
 
 def unassigned_penalty(o2o: np.ndarray, cands: Candidates, num_labels: int) -> int:
@@ -199,19 +223,26 @@ def relaxation_bound(problem: AssignmentProblem, table: np.ndarray, sub_cost: np
 
 def _complete(table: np.ndarray, cands: Candidates, chosen: list[int]) -> tuple[Solution, int]:
     """The best hybrid solution that uses exactly the chosen (disjoint) subsets: Hungarian for the rest."""
-    g = table.shape[0]
-    used = {j for n in chosen for j in cands.labels[n]}
-    preds = {int(cands.pred[n]) for n in chosen}
-    rest = np.array([j for j in range(g) if j not in used], dtype=np.int64)
-    cols = np.array([i for i in range(table.shape[1]) if i not in preds], dtype=np.int64)
+    g, n_cols = table.shape
+    free_label, free_col = np.ones(g, dtype=bool), np.ones(n_cols, dtype=bool)
+    for n in chosen:
+        free_label[list(cands.labels[n])] = False
+        free_col[cands.pred[n]] = False
+    rest, cols = np.flatnonzero(free_label), np.flatnonzero(free_col)
     col = np.full(g, -1, dtype=np.int64)
     cost = int(cands.cost[chosen].sum()) if chosen else 0
     if len(rest):
-        sub = table[np.ix_(rest, cols)]
+        sub = table[rest[:, None], cols[None, :]]
         picked = hungarian(sub)
         col[rest] = cols[picked]
         cost += int(sub[np.arange(len(rest)), picked].sum())
     return Solution(col, tuple(sorted(chosen))), cost
+
+
+def reduced_subset_costs(cands: Candidates, relax: Relaxation) -> np.ndarray:
+    """(N,) int64 reduced cost of every candidate subset under the relaxation's hybrid dual (>= 0)."""
+    v_sum = np.array([relax.v[list(js)].sum() for js in cands.labels], dtype=np.int64)
+    return cands.cost - relax.u[cands.pred] - v_sum
 
 
 def upper_bound(table: np.ndarray, cands: Candidates, relax: Relaxation, hungarian_col: np.ndarray):
@@ -227,7 +258,7 @@ def upper_bound(table: np.ndarray, cands: Candidates, relax: Relaxation, hungari
         sol, cost = _complete(table, cands, list(relax.complete))
         if cost < best_cost:
             best, best_cost, chosen = sol, cost, list(relax.complete)
-    reduced = cands.cost - relax.u[cands.pred] - np.array([relax.v[list(js)].sum() for js in cands.labels])
+    reduced = reduced_subset_costs(cands, relax)
     for n in np.argsort(reduced, kind="stable"):
         n = int(n)
         used = {j for m in chosen for j in cands.labels[m]}
@@ -237,6 +268,46 @@ def upper_bound(table: np.ndarray, cands: Candidates, relax: Relaxation, hungari
         if cost < best_cost:
             best, best_cost, chosen = sol, cost, chosen + [n]
     return best, best_cost
+
+
+def enumerate_subsets(
+    table: np.ndarray, cands: Candidates, reduced_y: np.ndarray, bound: int, hint: Solution, upper: int, limit: int
+) -> Solution | None:
+    """The optimum by exhaustive search over the candidate subsets, or None past `limit` completions.
+
+    A hybrid solution costs at least bound + the reduced costs of its subsets (the
+    relaxation's dual is feasible for the hybrid LP and its objective is `bound`), so
+    depth-first over disjoint combinations (one subset per prediction, cheapest reduced
+    cost first) prunes every branch whose bound reaches the best cost found; each
+    combination left is completed optimally by the Hungarian algorithm on the rest
+    (_complete). Exact: the result costs the optimum of the program. Starts from the
+    hint (cost `upper`), which covers the empty combination.
+    """
+    order = [int(n) for n in np.argsort(reduced_y, kind="stable") if bound + reduced_y[n] < upper]
+    best, best_cost, done = hint, upper, 0
+    stack: list[tuple[int, tuple[int, ...], int]] = [(0, (), 0)]  # (next position in order, chosen, their reduced cost)
+    while stack:
+        pos, chosen, red = stack.pop()
+        if chosen and bound + red >= best_cost:  # the best cost fell since this node was pushed
+            continue
+        if chosen:
+            done += 1
+            if done > limit:
+                return None
+            sol, cost = _complete(table, cands, list(chosen))
+            if cost < best_cost:
+                best, best_cost = sol, cost
+        used = {j for n in chosen for j in cands.labels[n]}
+        preds = {int(cands.pred[n]) for n in chosen}
+        # push in reverse so the cheapest extension is explored first
+        for at in range(len(order) - 1, pos - 1, -1):
+            n = order[at]
+            if bound + red + reduced_y[n] >= best_cost or int(cands.pred[n]) in preds:
+                continue
+            if used.intersection(cands.labels[n]):
+                continue
+            stack.append((at + 1, chosen + (n,), red + int(reduced_y[n])))
+    return best
 
 
 def solve_cpsat(

@@ -31,6 +31,9 @@ TARGETS = ("gt", "pseudo")
 PV_TARGETS = ("projected", "labels", "none")  # MapTRv2's projected map / segmentation images / off
 PV_LABELS = ("renderer", "segmenter")  # label images behind pv_targets=labels: true labels / segmenter output
 DIRECTION_MODES = ("target", "self")  # MapTR's cosine to the target's edges / MapVR's self-supervised one
+# data.label_store value: the store mapping.labels.pipeline builds (or has built) from the run's recon / segmenter /
+# post configs, single- or multi-trip by recon.multi_trip (mapping.train.run.pseudo_label_store)
+LABEL_STORE_AUTO = "auto"
 
 
 @dataclass(frozen=True)
@@ -62,11 +65,13 @@ class DataConfig:
     """Schema of the Hydra group `data`: samples, targets and their filters."""
 
     targets: str = "gt"  # gt: the world's GT map; pseudo: a label store
-    label_store: Optional[str] = None  # pseudo-label store folder (mapping.labels.store)
+    label_store: Optional[str] = None  # pseudo-label store folder (mapping.labels.store), or "auto" (LABEL_STORE_AUTO)
     min_coverage: float = 0.0  # tau_m: pseudo samples with less BEV coverage are dropped
     train_split: str = "train"
     val_split: str = "val"
     max_samples: int = 0  # > 0: only the first N training samples (demos, smoke tests)
+    gt_fraction: float = 1.0  # < 1: train on the GT of these whole training trips only (mapping.train.subset)
+    subset_seed: int = 0  # order in which trips enter the subset; subsets of one seed are nested
     image_scale: float = 1.0  # stored images -> model input (MapTR: 0.5 of nuScenes' 1600 x 900)
     pv_targets: str = "projected"
     pv_labels: str = "renderer"  # with pv_targets=labels: the renderer's true labels or the segmenter's output
@@ -74,21 +79,34 @@ class DataConfig:
     bev_seg_width_m: float = 0.6  # line width of the BEV seg targets (at least one BEV cell)
     depth_targets: bool = True  # LiDAR projected into the images (off: no depth loss)
     num_workers: int = 0
+    # a fourth class, lane centrelines (needs model.num_classes=4): the world's, path-wise (targets=gt), or
+    # centerline_store's (targets=pseudo; scripts/make_centerlines.py); validation always scores the world's
+    centerlines: bool = False
+    centerline_store: Optional[str] = None  # centreline label store folder (mapping.labels.centerline)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self) -> None:
         _check(self.targets in TARGETS, f"data.targets must be one of {TARGETS}, got {self.targets!r}")
         _check(
             self.targets != "pseudo" or bool(self.label_store),
-            "data.label_store must name a pseudo-label store folder when data.targets=pseudo",
+            f"data.label_store must name a pseudo-label store folder or {LABEL_STORE_AUTO!r} when data.targets=pseudo",
         )
         _check(0.0 <= self.min_coverage <= 1.0, f"data.min_coverage must be in [0, 1], got {self.min_coverage}")
         _check(self.max_samples >= 0, f"data.max_samples must be >= 0, got {self.max_samples}")
+        _check(0.0 < self.gt_fraction <= 1.0, f"data.gt_fraction must be in (0, 1], got {self.gt_fraction}")
+        _check(
+            self.gt_fraction == 1.0 or self.targets == "gt",
+            f"data.gt_fraction < 1 selects GT trips and needs data.targets=gt, got {self.targets!r}",
+        )
         _check(0 < self.image_scale <= 4, f"data.image_scale must be in (0, 4], got {self.image_scale}")
         _check(self.pv_targets in PV_TARGETS, f"data.pv_targets must be one of {PV_TARGETS}, got {self.pv_targets!r}")
         _check(self.pv_labels in PV_LABELS, f"data.pv_labels must be one of {PV_LABELS}, got {self.pv_labels!r}")
         _check(self.pv_densify_m > 0 and self.bev_seg_width_m > 0, "data.pv_densify_m / bev_seg_width_m must be > 0")
         _check(self.num_workers >= 0, f"data.num_workers must be >= 0, got {self.num_workers}")
+        _check(
+            not (self.centerlines and self.targets == "pseudo") or bool(self.centerline_store),
+            "data.centerline_store must name a centreline label store folder when data.centerlines and targets=pseudo",
+        )
 
 
 @dataclass(frozen=True)
@@ -102,6 +120,7 @@ class LossConfig:
     dir_weight: float = 0.005  # MapTR 0.005 (target); MapVR self-supervised: 0.002
     dir_mode: str = "target"
     dice_weight: float = 0.0  # MapVR rendered Dice (15 with MapVR losses); 0 = off
+    dice_masked: bool = True  # Dice over observed cells of Batch.bev_mask only (mask-aware); False: every cell (naive)
     dice_shape: tuple[int, int] = DICE_LOSS_SHAPE  # (rows along x, cols along y)
     tau_line: float = 2.0  # squared pixels of dice_shape
     tau_polygon: float = 4.0
@@ -148,6 +167,7 @@ class TrainConfig:
     eval_every: int = 0  # epochs between validation AP runs; 0: at the end only
     checkpoint_every: int = 1  # epochs between checkpoints (the last epoch always)
     resume: bool = True  # continue from log_dir/checkpoints/last.pt when it exists
+    init_from: Optional[str] = None  # model weights to start from (a checkpoint); fresh optimiser and schedule
     eval_batch_size: int = 2
     eval_max_predictions: int = 50  # MapTR's top-k over query x class scores
     loss: LossConfig = field(default_factory=LossConfig)

@@ -3,7 +3,9 @@
 A sample is one keyframe with its surround cameras (in the Sample's camera order).
 Targets are either the world's GT map (data.targets=gt; every BEV cell observed) or a
 pseudo-label from a label store (data.targets=pseudo; vectors + observed mask + coverage,
-samples with coverage < data.min_coverage dropped). Coordinates and rasters:
+samples with coverage < data.min_coverage dropped). With data.centerlines the element
+targets also hold lane centrelines (CENTERLINE_CLASS; centerline_targets), for a model of
+num_classes 4; BEV and PV seg targets stay the 3 map classes. Coordinates and rasters:
 - label_points: normalised (u, v) = normalize_points(x, y) of the ego frame, L points,
   polygons closed (mapping.train.targets);
 - bev_seg / bev_seg_valid on the model BEV grid; bev_mask on MASK_SPLIT_SHAPE
@@ -24,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mapping.conventions import MASK_SPLIT_SHAPE, NUM_POINTS, BevGrid, RoadClass
+from mapping.conventions import ELEMENT_CLASS_NAMES, MASK_SPLIT_SHAPE, NUM_POINTS, BevGrid, RoadClass
 from mapping.data.io import DataError, read_depth, read_image
 from mapping.data.lidar import read_lidar
 from mapping.data.records import Sample, VectorMap
@@ -50,12 +52,14 @@ class TargetSpec:
     depth_bins: DepthBins
     num_points: int = NUM_POINTS
     mask_shape: tuple[int, int] = MASK_SPLIT_SHAPE
+    num_classes: int = NUM_CLASSES  # of the model's class head: 4 when it predicts centrelines
 
     @staticmethod
     def of(model) -> "TargetSpec":
         return TargetSpec(
-            model.feature_stride, model.size_divisor, model.bev_grid, model.depth_bins, model.cfg.decoder.num_points
-        )
+            model.feature_stride, model.size_divisor, model.bev_grid, model.depth_bins, model.cfg.decoder.num_points,
+            num_classes=model.cfg.num_classes,
+        )  # fmt: skip
 
     def feature_shape(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         d, s = self.size_divisor, self.feature_stride
@@ -167,10 +171,13 @@ class MapDataset(Dataset):
         segmenter: Segmenter | None = None,
         segmentations: Mapping[str, Path] | None = None,
         seed: int = 0,
+        centerlines: Mapping[str, VectorMap] | None = None,
     ):
         """segmentations: trip token -> its folder of cached road-class images (mapping.labels.segment_cache),
-        read for pv_labels=segmenter instead of running `segmenter` on the fly."""
+        read for pv_labels=segmenter instead of running `segmenter` on the fly. centerlines: token ->
+        CENTERLINE_CLASS elements in its ego frame (centerline_targets), needed with data.centerlines."""
         self.root, self.cfg, self.spec, self.train, self.seed = Path(root), cfg, spec, train, seed
+        self.centerlines = _check_centerlines(cfg, spec, centerlines)
         self.label_store, self.segmenter, self.segmentations = label_store, segmenter, segmentations
         if label_store is not None:
             kept = set(label_store.tokens_with_coverage(cfg.min_coverage, [k.sample.token for k in frames]))
@@ -183,6 +190,10 @@ class MapDataset(Dataset):
                 "no samples left: the split is empty"
                 + (f" or no label in {label_store.root} has coverage >= {cfg.min_coverage}" if label_store else "")
             )
+        if self.centerlines is not None:
+            lacking = [k.sample.token for k in self.frames if k.sample.token not in self.centerlines]
+            if lacking:  # a centreline store made for other groups or splits
+                raise DataError(f"no centreline targets for {len(lacking)} samples: {lacking[:3]}")
         if cfg.pv_targets == "labels" and cfg.pv_labels == "segmenter" and segmenter is None and segmentations is None:
             raise ValueError("data.pv_labels=segmenter needs a segmenter or cached segmentations (MapDataset(...))")
         self.epoch = 0
@@ -205,6 +216,16 @@ class MapDataset(Dataset):
             return s.map_ego, None, 1.0
         label = self.label_store.read(s.token)
         return label.vectors, label.mask, float(label.coverage)
+
+    def elements(self, token: str, vectors: VectorMap) -> VectorMap:
+        """A sample's element targets: its map vectors, followed by its centrelines when the set has them."""
+        if self.centerlines is None:
+            return vectors
+        return VectorMap(vectors.elements + self.centerlines[token].elements)
+
+    def ground_truth(self) -> dict[str, VectorMap]:
+        """Token -> the world's GT elements of every sample (map, + centrelines), for evaluation."""
+        return {k.sample.token: self.elements(k.sample.token, k.sample.map_ego) for k in self.frames}
 
     def _rng(self, index: int) -> np.random.Generator | None:
         if not (self.train and self.cfg.augment.enabled):
@@ -261,7 +282,7 @@ class MapDataset(Dataset):
             else:
                 d = np.full(feat_hw, -1, np.int64)
             images.append(image), augs.append(img_aug), pv.append(t), pv_valid.append(v), depth.append(d)
-        classes, points = element_targets(vectors, spec.num_points)
+        classes, points = element_targets(self.elements(s.token, vectors), spec.num_points)
         grid = spec.bev_grid
         return {
             "token": s.token,
@@ -279,6 +300,35 @@ class MapDataset(Dataset):
             "depth": np.stack(depth),
             "coverage": np.float32(coverage),
         }
+
+
+def _check_centerlines(cfg: DataConfig, spec: TargetSpec, centerlines) -> Mapping[str, VectorMap] | None:
+    with_centerlines = len(ELEMENT_CLASS_NAMES)
+    if cfg.centerlines != (spec.num_classes == with_centerlines):
+        raise ValueError(
+            f"data.centerlines={cfg.centerlines} needs model.num_classes="
+            f"{with_centerlines if cfg.centerlines else NUM_CLASSES}, got {spec.num_classes}"
+        )
+    if cfg.centerlines and centerlines is None:
+        raise ValueError("data.centerlines needs centreline targets: MapDataset(centerlines=centerline_targets(...))")
+    return centerlines if cfg.centerlines else None
+
+
+def centerline_targets(store: WorldStore, cfg: DataConfig, split: str | None) -> dict[str, VectorMap] | None:
+    """Token -> CENTERLINE_CLASS targets of a split's keyframes when cfg.centerlines (None when off).
+
+    targets=gt: the world's lane centrelines, path-wise as MapTRv2 (mapping.labels.centerline);
+    targets=pseudo: the labels of cfg.centerline_store for the keyframes it holds.
+    """
+    from mapping.labels.centerline import gt_centerlines  # noqa: PLC0415 (only runs with centrelines)
+
+    if not cfg.centerlines:
+        return None
+    if cfg.targets == "gt":
+        return gt_centerlines(store, split)
+    labels = LabelStore.open(cfg.centerline_store)
+    tokens = [f.token for trip in store.trips(split) for f in trip.keyframes if f.token in labels]
+    return {t: labels.read(t).vectors for t in tokens}
 
 
 def segment_key(token: str, camera: str) -> str:

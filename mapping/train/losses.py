@@ -13,7 +13,8 @@ number of matched predictions in the batch (averaged over processes under DDP, >
   mode "self" (MapVR's self-supervised one): 1 - cos between consecutive edges of
   every matched prediction, summed, / N_pos.
 - dice: MapVR's rendered Dice of every matched prediction against the union of its
-  labels, over observed cells of Batch.bev_mask (mapping.train.losses_raster), / N_pos.
+  labels, over observed cells of Batch.bev_mask (mapping.train.losses_raster), / N_pos;
+  without dice_masked over every cell (a pseudo-label's unobserved cells count as empty).
 Once per batch: BEV seg BCE (pos_weight 4; with bev_masked only over observed cells),
 PV seg BCE over valid cells, depth cross-entropy over cells with a LiDAR target.
 Every term is computed in float32 and reported weighted.
@@ -207,7 +208,10 @@ class MapCriterion:
             if not rows:
                 continue
             classes, label_uv = batch.labels(b)
-            observed = _resized_mask(batch.bev_mask[b], c.dice_shape)
+            if c.dice_masked:
+                observed = _resized_mask(batch.bev_mask[b], c.dice_shape)
+            else:  # naive training: the label's unobserved cells count as empty
+                observed = points.new_ones(c.dice_shape)
             loss = rendered_dice_loss(
                 points[b, rows], label_uv.float(), torch.isin(classes, polygon_ids), groups[b], observed,
                 c.dice_shape, c.tau_line, c.tau_polygon,

@@ -7,6 +7,9 @@ lr(step) = lr x cosine(step / total) x warm-up(step), cosine from 1 down to
 min_lr_ratio over epochs x steps-per-epoch, warm-up linear from warmup_ratio to 1
 over warmup_iters (mmcv's CosineAnnealing + linear warm-up, as MapTR trains).
 
+train.init_from starts the model from another run's weights (semi-supervised fine-tuning);
+the optimiser, schedule and counters start fresh.
+
 Files under train.log_dir (rank 0): tb/ (TensorBoard scalars), checkpoints/last.pt
 and epoch_<k>.pt, report.json and report.md. A checkpoint holds the model, optimiser,
 schedule, grad scaler, step counters and RNG states; resuming from one continues the
@@ -37,6 +40,7 @@ from mapping.train.dataset import Batch, MapDataset, collate
 from mapping.train.evaluation import evaluate, mean_ap_summary, predict
 from mapping.train.losses import Losses, MapCriterion
 from mapping.train.matching import Assigner
+from mapping.train.semisup import load_pretrained_weights
 
 log = logging.getLogger("mapping.train")
 
@@ -140,6 +144,11 @@ class Trainer:
     ):
         self.cfg, self.device, self.ctx, self.assigner, self.seed = cfg, device, ctx, assigner, seed
         self.model = model.to(device)
+        last = Path(cfg.log_dir) / "checkpoints" / "last.pt" if cfg.log_dir else None
+        if cfg.init_from and not (cfg.resume and last is not None and last.is_file()):  # resuming wins
+            load_pretrained_weights(self.model, cfg.init_from)  # weights only
+            if ctx.is_main:
+                log.info("model weights from %s (train.init_from)", cfg.init_from)
         unused = cfg.loss.pv_weight == 0 or cfg.loss.bev_weight == 0  # heads outside the loss
         self.net = ddp.wrap(self.model, ctx, device, find_unused=unused)
         self.criterion = MapCriterion(cfg.loss, ddp.reduce_mean if ctx.distributed else None)

@@ -1,0 +1,4 @@
+# @package _global_
+# Tab. S1: BEV rendered at 40 px/m (re-rendered from the stored fields)
+recon:
+  bev_resolution: 0.025

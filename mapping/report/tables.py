@@ -1,0 +1,144 @@
+"""Markdown of the paper's tables from collected runs; every row links to the run folder it reads.
+
+AP is printed in percent with one decimal (the paper's format), columns in the paper's
+order: ped. (ped_crossing), div. (divider), bdry. (boundary), mean. A row whose run is not
+finished says why instead of numbers.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from mapping.report.collect import CLASSES, ApScores, LabelResult, TrainResult
+from mapping.report.config import Row
+
+AP_HEAD = "ped. | div. | bdry. | mean"
+DASH = "–"
+
+
+def pct(x: float | None) -> str:
+    return DASH if x is None else f"{100.0 * x:.1f}"
+
+
+def ap_cells(s: ApScores | None) -> str:
+    if s is None:
+        return " | ".join([DASH] * 4)
+    return " | ".join([*(pct(s.per_class.get(c)) for c in CLASSES), f"**{pct(s.mean)}**"])
+
+
+def link(folder: Path, out_dir: Path, text: str) -> str:
+    return f"[{text}]({Path(os.path.relpath(folder, out_dir)).as_posix()})"
+
+
+class Runs:
+    """What the tables read: per run id its folder, outcome status / message and collected result."""
+
+    def __init__(self, folders: Mapping[str, Path], status: Mapping[str, str], results: Mapping[str, object],
+                 out_dir: Path):  # fmt: skip
+        self.folders, self.status, self.results, self.out_dir = folders, status, results, out_dir
+
+    def ref(self, run_id: str) -> str:
+        """The run's link, or its status when it has no result."""
+        if run_id not in self.results:
+            return f"{run_id}: {self.status.get(run_id, 'not planned')}"
+        return link(self.folders[run_id], self.out_dir, run_id)
+
+    def train(self, run_id: str) -> TrainResult | None:
+        r = self.results.get(run_id)
+        return r if isinstance(r, TrainResult) else None
+
+    def labels(self, run_id: str) -> LabelResult | None:
+        r = self.results.get(run_id)
+        return r if isinstance(r, LabelResult) else None
+
+
+def tab1(rows: Sequence[Row], runs: Runs, split: str) -> str:
+    """Pseudo-label AP against the GT, full BEV range and observed area only (paper Tab. 1)."""
+    lines = [f"| Pseudo-labels | Evaluation area | {AP_HEAD} | keyframes | split | run |",
+             "|---|---|" + "---:|" * 5 + "---|---|"]
+    for row in rows:
+        r = runs.labels(row.run)
+        s = r.pick(split) if r else split
+        for area, scores in (("Full BEV range", r.full.get(s) if r else None),
+                             ("Observed area only", r.observed.get(s) if r else None)):  # fmt: skip
+            n = str(scores.num_samples) if scores else DASH
+            lines.append(f"| {row.label} | {area} | {ap_cells(scores)} | {n} | {s} | {runs.ref(row.run)} |")
+    return "\n".join(lines)
+
+
+def tab_train(rows: Sequence[Row], runs: Runs, head: str = "Training") -> str:
+    """Online model AP on the validation split, full GT (paper Tab. 2 / Tab. 3)."""
+    lines = [f"| {head} | {AP_HEAD} | train samples | steps | minutes | run |", "|---|" + "---:|" * 7 + "---|"]
+    for row in rows:
+        r = runs.train(row.run)
+        extra = f"{r.train_samples} | {r.steps} | {r.seconds / 60:.1f}" if r else " | ".join([DASH] * 3)
+        lines.append(f"| {row.label} | {ap_cells(r.full if r else None)} | {extra} | {runs.ref(row.run)} |")
+    return "\n".join(lines)
+
+
+def tab_s1(rows: Sequence[Row], runs: Runs, split: str) -> str:
+    """Post-processing sweep: AP on the observed area per class (rows) and variant (columns), paper Tab. S1."""
+    heads = [f"{row.group} {row.label}".strip() for row in rows]
+    scores = []
+    for row in rows:
+        r = runs.labels(row.run)
+        scores.append(r.observed.get(r.pick(split)) if r else None)
+    lines = ["| AP (observed) | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(rows)]
+    for name, key in (("ped.", "ped_crossing"), ("div.", "divider"), ("bdry.", "boundary")):
+        lines.append(f"| {name} | " + " | ".join(pct(s.per_class.get(key)) if s else DASH for s in scores) + " |")
+    lines.append("| **mean** | " + " | ".join(f"**{pct(s.mean)}**" if s else DASH for s in scores) + " |")
+    lines.append("| run | " + " | ".join(runs.ref(row.run) for row in rows) + " |")
+    return "\n".join(lines)
+
+
+def coverage_stats(values: Sequence[float]) -> tuple[float, float, float]:
+    """Mean coverage and the shares of keyframes with coverage >= 30 % and >= 50 % (the paper's tau_m)."""
+    if not values:
+        return float("nan"), float("nan"), float("nan")
+    n = len(values)
+    return sum(values) / n, sum(v >= 0.3 for v in values) / n, sum(v >= 0.5 for v in values) / n
+
+
+def tab_coverage(rows: Sequence[Row], runs: Runs, split: str) -> str:
+    """The numbers behind Fig. 5: mean BEV coverage, the shares above tau_m, label generation time (all groups)."""
+    lines = ["| Pseudo-labels | keyframes | mean coverage | >= 30 % | >= 50 % | split | label generation min | run |",
+             "|---|---:|---:|---:|---:|---|---:|---|"]  # fmt: skip
+    for row in rows:
+        r = runs.labels(row.run)
+        if r is None:
+            lines.append(f"| {row.label} | " + " | ".join([DASH] * 4) + f" | {split} | {DASH} | {runs.ref(row.run)} |")
+            continue
+        s = r.pick(split)
+        vals = r.coverages(s)
+        mean, p30, p50 = coverage_stats(vals)
+        lines.append(f"| {row.label} | {len(vals)} | {pct(mean)} % | {pct(p30)} % | {pct(p50)} % | {s} | "
+                     f"{r.total_s / 60:.1f} | {runs.ref(row.run)} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def tab_curve(points: Sequence[tuple[float, str, str]], pretrain: str, runs: Runs) -> str:
+    """Fig. 7's numbers: per GT fraction the GT-only and semi-supervised mAP (validation, full GT)."""
+    lines = ["| GT fraction | train samples | GT only | semi-supervised | gain | runs |", "|---:|---:|---:|---:|---:|---|"]
+    for f, semi_id, gt_id in points:
+        semi, gt = runs.train(semi_id), runs.train(gt_id)
+        n = (semi or gt).train_samples if (semi or gt) else None
+        gain = f"{100 * (semi.full.mean - gt.full.mean):+.1f}" if semi and gt else DASH
+        lines.append(f"| {100 * f:g} % | {n if n is not None else DASH} | {pct(gt.full.mean if gt else None)} | "
+                     f"{pct(semi.full.mean if semi else None)} | {gain} | {runs.ref(gt_id)}, {runs.ref(semi_id)} |")
+    pre = runs.train(pretrain)
+    lines.append(f"| 0 % (pre-training only) | {DASH} | {DASH} | {pct(pre.full.mean if pre else None)} | {DASH} | "
+                 f"{runs.ref(pretrain)} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def tab_runs(planned: Mapping[str, object], runs: Runs, commands: Mapping[str, str]) -> str:
+    """Every run: status, folder and the exact command (the config that produced its numbers)."""
+    lines = ["| run | script | status | folder | command |", "|---|---|---|---|---|"]
+    for run_id, run in planned.items():
+        path = runs.folders[run_id]
+        folder = link(path, runs.out_dir, path.name) if path.is_dir() else f"{path} (not created)"
+        cmd = commands[run_id].replace("|", "\\|")
+        lines.append(f"| {run_id} | {run.script} | {runs.status.get(run_id, '?')} | {folder} | `{cmd}` |")
+    return "\n".join(lines)
