@@ -68,11 +68,12 @@ def pretrain_overrides(task_overrides: Sequence[str], cfg: SemisupConfig) -> lis
     return [f"+exp={exp}", *forwarded, *cfg.pretrain_overrides]
 
 
-def _flatten(d: Mapping, prefix: str = "") -> dict:
+def flatten_config(d: Mapping, prefix: str = "") -> dict:
+    """Nested config mapping -> {dotted key: leaf value}."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        out.update(_flatten(v, f"{key}.") if isinstance(v, Mapping) else {key: v})
+        out.update(flatten_config(v, f"{key}.") if isinstance(v, Mapping) else {key: v})
     return out
 
 
@@ -82,7 +83,7 @@ def config_differences(old: Mapping, new: Mapping, neutral: Sequence[str] = NEUT
     A key only one side holds is a schema field added (with its default) or removed since the
     older run, not a change of that run's recipe.
     """
-    a, b = _flatten(old), _flatten(new)
+    a, b = flatten_config(old), flatten_config(new)
     keys = (k for k in a.keys() & b.keys() if not any(k == n or (n.endswith(".") and k.startswith(n)) for n in neutral))
     return sorted(k for k in keys if a[k] != b[k])
 

@@ -40,7 +40,7 @@ from mapping.train.dataset import Batch, MapDataset, collate
 from mapping.train.evaluation import evaluate, mean_ap_summary, predict
 from mapping.train.losses import Losses, MapCriterion
 from mapping.train.matching import Assigner
-from mapping.train.semisup import load_pretrained_weights
+from mapping.train.semisup import flatten_config, load_pretrained_weights
 
 log = logging.getLogger("mapping.train")
 
@@ -108,19 +108,11 @@ class RunReport:
         return "\n".join(lines) + "\n"
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        out.update(_flatten(v, f"{key}.") if isinstance(v, dict) else {key: v})
-    return out
-
-
 def _config_changes(old: dict, new: dict) -> list[str]:
     """Dotted keys whose values differ between two run configs (both empty: none)."""
     if not old or not new:
         return []
-    a, b = _flatten(old), _flatten(new)
+    a, b = flatten_config(old), flatten_config(new)
     return sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
 
 
