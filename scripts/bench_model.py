@@ -228,7 +228,7 @@ def time_stages(
 
 
 def _summary(times: list[float], batch: int) -> dict[str, float]:
-    q = statistics.quantiles(times, n=10) if len(times) >= 2 else [times[0]] * 9
+    q = statistics.quantiles(times, n=10, method="inclusive") if len(times) >= 2 else [times[0]] * 9
     med = statistics.median(times)
     return {"median_ms": 1e3 * med, "p10_ms": 1e3 * q[0], "p90_ms": 1e3 * q[-1], "fps": batch / med}
 

@@ -29,34 +29,57 @@ case $phase in
     ;;
   train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
     source .gpu_extras/setup.sh
-    run bench_train python scripts/bench_train.py --preset r50 --device cuda --batch 2 --amp --out "$OUT/bench_train.json" \
-        --modes plain plain_before plain_dice mask_aware mask_aware_before
+    run bench_train timeout 240 python scripts/bench_train.py --preset r50 --device cuda --batch 2 --amp --out "$OUT/bench_train.json" \
+        --modes ${MODES:-plain plain_dice mask_aware}
     # the model imports the warp splat kernel, so it is measured here with both bundles
-    run bench_model python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown --out "$OUT/bench_model.json"
-    run bench_model_nobench python scripts/bench_model.py --preset r50 --device cuda --amp --no-cudnn-benchmark \
-        --out "$OUT/bench_model_nobench.json"
+    run bench_model timeout 200 python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown --splat both --train-memory \
+        --out "$OUT/bench_model.json"
+    [ "${NOBENCH:-0}" = 1 ] && run bench_model_nobench timeout 120 python scripts/bench_model.py --preset r50 --device cuda --amp \
+        --no-cudnn-benchmark --out "$OUT/bench_model_nobench.json"
     ;;
-  experiments)  # both bundles unpacked; Tab. 2 rows on the default world with the demo's tiny-model recipe
-    # The label stores are the ones recon=cpu makes (carry data/labels/<world> from a CPU run, or they
-    # are built here). One probe epoch of the slowest run (mask-aware) sizes the schedule so that the
-    # five runs, trained side by side on the one GPU, finish within BUDGET_S seconds.
+  experiments)  # both bundles unpacked; Tab. 2 / Tab. 3 rows on the default world with the demo's tiny-model recipe
+    # The world is simulated here (device=cuda) if missing; the label stores are the ones recon=cpu makes
+    # (carry data/labels/<world>/{single,multi}_trip-* and data/segmentations/<world> from a CPU run, or they
+    # are built here). One probe epoch of the slowest run (mask-aware multi-trip, alone) sizes the schedule
+    # so that the runs, trained side by side on the one GPU, finish within BUDGET_S seconds (FACTOR: assumed
+    # slow-down of a run among the others). Every run checkpoints each epoch: one cut short resumes when
+    # the phase is started again on the same machine (RESUME=1 skips the simulation and the probe).
     source .gpu_extras/setup.sh
     budget=${BUDGET_S:-400}
-    common=(recon=cpu device=cuda data.num_workers=2 train.checkpoint_every=1000 train.resume=false)
-    run probe python scripts/train.py "+exp=[demo,multitrip]" "${common[@]}" train.epochs=1 \
-        train.name=gpu_probe train.log_dir=data/runs/gpu_probe
-    epochs=$(python -c "import json; s = json.load(open('data/runs/gpu_probe/report.json'))['seconds']; \
-print(max(4, min(${MAX_EPOCHS:-60}, int($budget / (2.5 * s)))))")
-    echo "probe epoch ${epochs} epochs"
-    for exp in gt naive_single naive_multi singletrip multitrip; do
-      python scripts/train.py "+exp=[demo,$exp]" "${common[@]}" train.epochs="$epochs" train.name="gpu_$exp" \
-          train.log_dir="data/runs/gpu_$exp" > "$OUT/train_$exp.log" 2>&1 &
+    factor=${FACTOR:-3}
+    exps=(${EXPS:-demo naive_multi multitrip ablation/r2_tau30 ablation/r3_render_dir ablation/r4_pv_seg singletrip})
+    common=(recon=cpu device=${DEVICE:-cuda} data.num_workers=2 train.checkpoint_every=1 seed=${SEED:-0})
+    if [ "${RESUME:-0}" != 1 ]; then
+      run simulate python scripts/simulate.py device=cuda
+      run probe timeout 150 python scripts/train.py "+exp=[demo,multitrip]" "${common[@]}" train.epochs=1 \
+          train.resume=false train.name=gpu_probe train.log_dir=data/runs/gpu_probe
+      python -c "import json; s = json.load(open('data/runs/gpu_probe/report.json'))['seconds']; \
+print(max(${MIN_EPOCHS:-4}, min(${MAX_EPOCHS:-60}, int($budget / ($factor * s)))))" > data/runs/gpu_epochs.txt || exit 1
+    fi
+    epochs=$(cat data/runs/gpu_epochs.txt)
+    echo "schedule: ${epochs} epochs for ${#exps[@]} runs side by side"
+    for exp in "${exps[@]}"; do
+      name=gpu_${exp##*/}_s${SEED:-0}
+      [ "$exp" = demo ] && spec=demo || spec="[demo,$exp]"
+      timeout $((budget + 60)) python scripts/train.py "+exp=$spec" "${common[@]}" train.epochs="$epochs" \
+          train.name="$name" train.log_dir="data/runs/$name" > "$OUT/train_$name.log" 2>&1 &
     done
     wait
-    for exp in gt naive_single naive_multi singletrip multitrip; do
-      mkdir -p "$OUT/runs/$exp" && cp data/runs/gpu_$exp/report.{json,md} "$OUT/runs/$exp/" 2>/dev/null
-      echo "=== $exp"; tail -n 4 "$OUT/train_$exp.log"
+    for exp in "${exps[@]}"; do
+      name=gpu_${exp##*/}_s${SEED:-0}
+      mkdir -p "$OUT/runs/$name" && cp data/runs/$name/report.{json,md} "$OUT/runs/$name/" 2>/dev/null
+      echo "=== $name"; tail -n 3 "$OUT/train_$name.log"
     done
+    python - "$OUT/runs" <<'PY'
+import json, pathlib, sys
+for r in sorted(pathlib.Path(sys.argv[1]).glob("*/report.json")):
+    rep = json.loads(r.read_text())
+    ev = rep["evals"][-1]["results"] if rep.get("evals") else []
+    aps = " ".join(f"{e['mode']} {100 * e['mAP']:.1f} (" + "/".join(f"{100 * a['mean']:.1f}" for a in e["AP"].values()) + ")"
+                   for e in ev)
+    print(r.parent.name, rep["train_samples"], rep["steps"], f"{rep['seconds']:.0f}s",
+          f"{rep['step_seconds_median'] * 1e3:.0f}ms", aps)
+PY
     ;;
   extras)
     source .gpu_extras/setup.sh
