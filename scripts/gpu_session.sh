@@ -29,10 +29,10 @@ case $phase in
     ;;
   train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
     source .gpu_extras/setup.sh
-    run bench_train timeout 240 python scripts/bench_train.py --preset r50 --device cuda --batch 2 --amp --out "$OUT/bench_train.json" \
+    run bench_train timeout ${TRAIN_BENCH_S:-240} python scripts/bench_train.py --preset r50 --device cuda --batch 2 --amp --out "$OUT/bench_train.json" \
         --modes ${MODES:-plain plain_dice mask_aware}
     # the model imports the warp splat kernel, so it is measured here with both bundles
-    run bench_model timeout 200 python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown --splat both --train-memory \
+    run bench_model timeout ${MODEL_BENCH_S:-200} python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown --splat both --train-memory \
         --out "$OUT/bench_model.json"
     [ "${NOBENCH:-0}" = 1 ] && run bench_model_nobench timeout 120 python scripts/bench_model.py --preset r50 --device cuda --amp \
         --no-cudnn-benchmark --out "$OUT/bench_model_nobench.json"
@@ -62,7 +62,7 @@ print(max(${MIN_EPOCHS:-4}, min(${MAX_EPOCHS:-60}, int($budget / ($factor * s)))
       name=gpu_${exp##*/}_s${SEED:-0}
       [ "$exp" = demo ] && spec=demo || spec="[demo,$exp]"
       timeout $((budget + 60)) python scripts/train.py "+exp=$spec" "${common[@]}" train.epochs="$epochs" \
-          train.name="$name" train.log_dir="data/runs/$name" > "$OUT/train_$name.log" 2>&1 &
+          train.name="$name" train.log_dir="data/runs/$name" hydra.run.dir="data/runs/$name/hydra" > "$OUT/train_$name.log" 2>&1 &
     done
     wait
     for exp in "${exps[@]}"; do

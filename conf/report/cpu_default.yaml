@@ -6,8 +6,8 @@
 # ${data_root}/runs (and run into them with the same overrides where missing); the rest
 # (GT, Tab. 3 row 3, the label evaluations, Tab. S1's variants, Fig. 7) run in the report's
 # folder. Measured on the development machine (2 cores): see docs/results/cpu_default/.
-# Fig. 7 fine-tunes the multi-trip run's last checkpoint, every point with the demo's 14 epochs
-# over its subset (fewer steps for fewer trips, as a user fine-tuning on a small set would).
+# Fig. 7 fine-tunes the multi-trip run's last checkpoint; as in the gpu preset, a point at GT
+# fraction f trains round(14 / f) epochs, so every point gets about the 2310 steps of the demo.
 defaults:
   - report_schema
   - _self_
@@ -76,3 +76,6 @@ fig7:
   semisup: ["+exp=[demo,semisup]"]
   gt_only: ["+exp=[demo,gt_fraction]"]
   gt_full_run: gt
+  base_epochs: 14
+  scale_epochs: true
+  base_checkpoint_every: 7  # 2 epoch files per run (plus last.pt)
