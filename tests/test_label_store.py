@@ -80,3 +80,24 @@ def test_errors_name_file_and_field(tmp_path, rng):
     (tmp_path / "s" / "index.json").write_text('{"version": 1, "config_hash": "h", "grid": {}, "samples": {}}')
     with pytest.raises(DataError, match="field 'grid'"):
         LabelStore.open(tmp_path / "s")
+
+
+def test_atomic_writes_get_the_umask_mode_not_the_temporary_one(tmp_path, rng):
+    """mkstemp / mkdtemp make 0600 / 0700 entries; what is renamed into place must read like open()'s."""
+    import os  # noqa: PLC0415
+
+    from mapping.data.io import atomic_directory, atomic_write_json, write_array  # noqa: PLC0415
+    from mapping.eval.io import save_masks  # noqa: PLC0415
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    atomic_write_json(tmp_path / "a.json", {"x": 1})
+    write_array(tmp_path / "b.npy", np.zeros(3))
+    save_masks(tmp_path / "m.npz", {"t": np.ones((4, 2), bool)})
+    with atomic_directory(tmp_path / "d") as d:
+        (d / "f.txt").write_text("x")
+    for name in ("a.json", "b.npy", "m.npz"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o666 & ~mask, name
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o777 & ~mask
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.npy", "d", "m.npz"]  # no temporaries left
+    assert np.load(tmp_path / "m.npz")["t"].all()

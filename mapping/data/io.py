@@ -25,16 +25,31 @@ class DataError(ValueError):
     """A file on disk is missing, unreadable or not what its format says."""
 
 
-def _tmp_path(path: Path) -> Path:
+def _read_umask() -> int:
+    mask = os.umask(0o022)  # the umask can only be read by setting it: once, at import
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
+# mkstemp / mkdtemp create 0600 / 0700 entries; a renamed temporary gets the mode that open() /
+# mkdir() would have given the final name, so stores and caches stay readable on shared machines.
+FILE_MODE = 0o666 & ~_UMASK
+DIR_MODE = 0o777 & ~_UMASK
+
+
+def temp_sibling(path: Path) -> Path:
+    """A new empty file beside `path` (same folder, hidden name) to write and then os.replace onto it."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, FILE_MODE)
     return Path(tmp)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
+    tmp = temp_sibling(path)
     try:
         with open(tmp, "wb") as f:
             f.write(data)
@@ -116,7 +131,7 @@ def read_depth(path: str | os.PathLike) -> np.ndarray:
 def write_array(path: str | os.PathLike, array: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
+    tmp = temp_sibling(path)
     try:
         with open(tmp, "wb") as f:
             np.save(f, array, allow_pickle=False)
@@ -158,6 +173,7 @@ def atomic_directory(final: str | os.PathLike) -> Iterator[Path]:
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    os.chmod(tmp, DIR_MODE)
     try:
         yield tmp
         if final.exists():

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from mapping.conventions import MAP_CLASS_NAMES
+from mapping.data.io import atomic_write_bytes, temp_sibling
 from mapping.data.records import MapElement, VectorMap
 from mapping.eval.chamfer_ap import ScoredElement
 from mapping.geometry import BevMask, grid_for_mask
@@ -114,11 +114,7 @@ def load_masks(path: str | os.PathLike) -> dict[str, BevMask]:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, text.encode())
 
 
 def save_predictions(path: str | os.PathLike, predictions: Mapping[str, Sequence[ScoredElement]]) -> None:
@@ -140,10 +136,13 @@ def save_masks(path: str | os.PathLike, masks: Mapping[str, BevMask | np.ndarray
     arrays = {t: np.asarray(m.mask if isinstance(m, BevMask) else m, dtype=bool) for t, m in masks.items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    os.close(fd)
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    tmp = temp_sibling(path)
+    try:
+        with open(tmp, "wb") as f:  # a file object: savez adds no ".npz" to the name
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def write_results(json_path: str | os.PathLike, results: Mapping[str, dict], md_path=None, markdown: str = "") -> None:
