@@ -71,14 +71,18 @@ print(max(${MIN_EPOCHS:-4}, min(${MAX_EPOCHS:-60}, int($budget / ($factor * s)))
       echo "=== $name"; tail -n 3 "$OUT/train_$name.log"
     done
     python - "$OUT/runs" <<'PY'
-import json, pathlib, sys
-for r in sorted(pathlib.Path(sys.argv[1]).glob("*/report.json")):
-    rep = json.loads(r.read_text())
-    ev = rep["evals"][-1]["results"] if rep.get("evals") else []
-    aps = " ".join(f"{e['mode']} {100 * e['mAP']:.1f} (" + "/".join(f"{100 * a['mean']:.1f}" for a in e["AP"].values()) + ")"
-                   for e in ev)
-    print(r.parent.name, rep["train_samples"], rep["steps"], f"{rep['seconds']:.0f}s",
-          f"{rep['step_seconds_median'] * 1e3:.0f}ms", aps)
+import pathlib, sys
+from mapping.data.io import DataError
+from mapping.report.collect import read_train_result
+for folder in sorted(p.parent for p in pathlib.Path(sys.argv[1]).glob("*/report.json")):
+    try:
+        r = read_train_result(folder)
+    except DataError as e:
+        print(folder.name, e)
+        continue
+    aps = " ".join(f"{mode} {100 * a.mean:.1f} (" + "/".join(f"{100 * v:.1f}" for v in a.per_class.values()) + ")"
+                   for mode, a in (("full", r.full), ("observed", r.observed)) if a is not None)
+    print(folder.name, r.train_samples, r.steps, f"{r.seconds:.0f}s", f"{r.step_seconds * 1e3:.0f}ms", aps)
 PY
     ;;
   extras)

@@ -48,6 +48,7 @@ class TrainResult:
     steps: int
     seconds: float
     config: dict
+    step_seconds: float = float("nan")  # median optimiser step (the trainer's step_seconds_median)
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,7 @@ def read_train_result(folder: str | Path) -> TrainResult:
     return TrainResult(
         Path(folder), ApScores.from_dict(by_mode["full"], str(path)), observed, int(rep["train_samples"]),
         int(rep["val_samples"]), int(rep["epochs"]), int(rep["steps"]), float(rep["seconds"]), rep.get("config") or {},
+        float(rep.get("step_seconds_median", "nan")),
     )  # fmt: skip
 
 
