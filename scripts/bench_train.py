@@ -6,7 +6,7 @@ ped crossings), a BEV mask observing a random half-plane for the mask-aware mode
 PV / depth targets. Each mode runs the Trainer's step (forward under autocast on CUDA with
 --amp, assignment per decoder layer and sample, losses, backward, clipping, AdamW) after
 warm-up; medians per phase (synchronised), and the ratio of every mode to `plain`,
-measured in the same process.
+measured in the same process, the modes taking turns step by step (round-robin).
 
     python scripts/bench_train.py --preset r50 --device cuda --batch 4 --amp   # GPU numbers
     python scripts/bench_train.py --preset tiny --device cpu --height 56 --width 200
@@ -15,7 +15,8 @@ mask_aware (hybrid assignment + masked Dice / BEV / focal exclusion); the defaul
 mask_aware_before / plain_before: the same losses with the assignment as it ran before
 the batched pass (split, costs and problem one (layer, sample) at a time; mask-aware:
 the program left after the bound always to CP-SAT, on a thread pool), the baselines of
-the speed-up in one process.
+the speed-up in one process. mask_aware_dice_before: mask_aware with the Dice loss as it
+ran before the one-pass version (one raster pass per decoder layer and sample).
 The assign column is also printed as a share of the step.
 """
 
@@ -35,14 +36,15 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from mapping.configs import register_configs, to_dataclass
-from mapping.conventions import MASK_SPLIT_SHAPE, normalize_points
+from mapping.conventions import MASK_SPLIT_SHAPE, POLYGON_CLASSES, normalize_points
 from mapping.geometry import resample_polyline
 from mapping.model import MapModel, ModelConfig
 from mapping.train.assign import AssignConfig, assign
 from mapping.train.config import LossConfig, TrainConfig
 from mapping.train.costs import CostConfig, build_problem
 from mapping.train.dataset import Batch
-from mapping.train.losses import MapCriterion
+from mapping.train.losses import MapCriterion, _resized_mask
+from mapping.train.losses_raster import rendered_dice_loss
 from mapping.train.matching import Matching, hungarian_match, make_assigner, split_predictions
 from mapping.train.trainer import build_optimizer
 
@@ -60,7 +62,36 @@ MODES = {
         LossConfig(dice_weight=15.0, dir_mode="self", dir_weight=0.002, bev_masked=True, cls_exclude_masked=True),
     ),
 }
+MODES["mask_aware_dice_before"] = MODES["mask_aware"]
 DEFAULT_MODES = ["plain", "plain_dice", "mask_aware"]
+
+
+class PerSampleDiceCriterion(MapCriterion):
+    """The criterion with its Dice as it ran before the one-pass version: one soft-raster pass
+    per (decoder layer, sample), each rendering that sample's labels again (the former path)."""
+
+    def _dice(self, outputs, batch: Batch, positives) -> torch.Tensor:
+        c = self.cfg
+        per_layer = []
+        for layer, (pos_b, pos_i, groups, _) in enumerate(positives):
+            total = outputs.points.new_zeros((), dtype=torch.float32)
+            for b in range(batch.size):
+                rows = [(i, g) for bb, i, g in zip(pos_b, pos_i, groups) if bb == b]
+                if not rows:
+                    continue
+                classes, label_uv = batch.labels(b)
+                observed = _resized_mask(batch.bev_mask[b], c.dice_shape)
+                loss = rendered_dice_loss(
+                    outputs.points[layer, b, [i for i, _ in rows]].float(), label_uv.float(),
+                    torch.isin(classes, torch.tensor(sorted(POLYGON_CLASSES), device=classes.device)),
+                    [g for _, g in rows], observed, c.dice_shape, c.tau_line, c.tau_polygon,
+                )  # fmt: skip
+                total = total + loss.sum()
+            per_layer.append(total)
+        return torch.stack(per_layer)
+
+
+CRITERIA = {"mask_aware_dice_before": PerSampleDiceCriterion}
 
 
 class PerProblemAssigner:
@@ -169,27 +200,38 @@ def make_batch(model: MapModel, b: int, n: int, hw: tuple[int, int], g: int, rng
     )
 
 
+PHASES = ("forward", "assign", "loss", "backward_step", "total")
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
-def time_mode(model, batch, mode, device, amp: bool, warmup: int, iters: int) -> dict[str, float]:
-    assign_cfg, loss_cfg = MODES[mode]
-    assigner, criterion = make_mode_assigner(mode, assign_cfg), MapCriterion(loss_cfg)
-    opt = build_optimizer(model, TrainConfig())
-    scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    phases: dict[str, list[float]] = {k: [] for k in ("forward", "assign", "loss", "backward_step", "total")}
-    for it in range(warmup + iters):
+class ModeStep:
+    """One mode's training step on the shared model: its assigner, criterion, optimiser and
+    gradient scaler, and the per-phase times of the steps after warm-up."""
+
+    def __init__(self, model, mode: str, amp: bool):
+        assign_cfg, loss_cfg = MODES[mode]
+        self.model, self.amp = model, amp
+        self.assigner = make_mode_assigner(mode, assign_cfg)
+        self.criterion = CRITERIA.get(mode, MapCriterion)(loss_cfg)
+        self.opt = build_optimizer(model, TrainConfig())
+        self.scaler = torch.amp.GradScaler("cuda", enabled=amp)
+        self.phases: dict[str, list[float]] = {k: [] for k in PHASES}
+
+    def __call__(self, batch, device, record: bool) -> None:
+        model, opt, scaler = self.model, self.opt, self.scaler
         _sync(device)
         t0 = time.perf_counter()
-        with torch.autocast("cuda", dtype=torch.float16, enabled=amp):
+        with torch.autocast("cuda", dtype=torch.float16, enabled=self.amp):
             out = model(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
         _sync(device)
         t1 = time.perf_counter()
-        matchings = assigner(out, batch)
+        matchings = self.assigner(out, batch)
         t2 = time.perf_counter()
-        losses = criterion(out, batch, matchings)
+        losses = self.criterion(out, batch, matchings)
         _sync(device)
         t3 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
@@ -200,10 +242,20 @@ def time_mode(model, batch, mode, device, amp: bool, warmup: int, iters: int) ->
         scaler.update()
         _sync(device)
         t4 = time.perf_counter()
-        if it >= warmup:
-            for k, v in zip(phases, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
-                phases[k].append(v)
-    return {k: statistics.median(v) for k, v in phases.items()}
+        if record:
+            for k, v in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+                self.phases[k].append(v)
+
+
+def time_modes(model, batch, modes, device, amp: bool, warmup: int, iters: int) -> dict[str, dict[str, float]]:
+    """Median seconds per phase of each mode's step. The modes take turns step by step
+    (round-robin), so that drift of the machine (clocks, other jobs, allocator state) hits
+    every mode alike instead of whichever ran last; each keeps its own optimiser state."""
+    steps = {m: ModeStep(model, m, amp) for m in modes}
+    for it in range(warmup + iters):
+        for step in steps.values():
+            step(batch, device, record=it >= warmup)
+    return {m: {k: statistics.median(v) for k, v in s.phases.items()} for m, s in steps.items()}
 
 
 def time_assigners(model, batch, modes, device, amp: bool, warmup: int, iters: int) -> dict[str, dict[str, float]]:
@@ -262,7 +314,7 @@ def main() -> None:
         for mode, r in results.items():
             print(f"{mode:>17}: assign median {r['assign_median'] * 1e3:8.1f} ms  min {r['assign_min'] * 1e3:8.1f} ms")
     else:
-        results = {mode: time_mode(model, batch, mode, device, amp, args.warmup, args.iters) for mode in args.modes}
+        results = time_modes(model, batch, args.modes, device, amp, args.warmup, args.iters)
         base = results.get("plain", next(iter(results.values())))["total"]
         for mode, r in results.items():
             parts = "  ".join(f"{k} {v * 1e3:7.1f} ms" for k, v in r.items())

@@ -156,6 +156,48 @@ def test_criterion_excludes_fully_masked_unmatched_and_uses_groups_for_dice():
     assert float(losses_all.terms["cls"]) == pytest.approx(2.0 * 0.25 * (2 * 0.25 + 7 * 0.75) * LOG2 / 2, rel=1e-6)
 
 
+@pytest.mark.parametrize("masked", [True, False])
+def test_criterion_dice_of_all_layers_and_samples_matches_each_rendered_alone(masked):
+    # 2 layers x 2 samples, padded labels (sample 1 has 2 of 3), o2o and o2m groups, a polygon, a
+    # sample whose mask differs, a layer of sample 1 without positives: the one-pass Dice must
+    # equal rendered_dice_loss called per (layer, sample) on the unpadded labels
+    gen = torch.Generator().manual_seed(3)
+    labels = torch.rand(2, 3, 5, 2, generator=gen) * 0.6 + 0.2
+    labels[0, 1, -1] = labels[0, 1, 0]  # the ped crossing is a closed ring
+    classes = torch.tensor([[0, 1, 0], [2, 2, -1]])
+    pred = (labels[None, :, [0, 1, 2, 0]] + 0.03 * torch.randn(2, 2, 4, 5, 2, generator=gen)).requires_grad_()
+    mask = torch.ones(2, 16, 8, dtype=torch.bool)
+    mask[1, :, 4:] = False
+    outputs = _outputs(pred, torch.zeros(2, 2, 4, 3))
+    batch = _batch(classes, labels, mask)
+    shape = (12, 6)  # != the mask's, so the mask is resized
+    per_layer = [
+        [Matching(_result([0, 1, -1, -1], [(), (), (2,), ()]), np.zeros(4, bool)),
+         Matching(_result([-1, -1, -1, -1], [(0, 1), (), (), ()]), np.zeros(4, bool))],
+        [Matching(_result([2, -1, 1, 0]), np.zeros(4, bool)),
+         Matching(_result([-1, -1, -1, -1]), np.zeros(4, bool))],
+    ]  # fmt: skip
+    cfg = LossConfig(**MAP_ONLY, dir_weight=0.0, dice_weight=2.0, dice_shape=shape, dice_masked=masked)
+    losses = MapCriterion(cfg)(outputs, batch, per_layer)
+    for layer, matchings in enumerate(per_layer):
+        total, num_pos = 0.0, 0
+        for b, m in enumerate(matchings):
+            rows = [(i, g) for i, g in enumerate(m.result.label_groups()) if g]
+            num_pos += len(rows)
+            if not rows:
+                continue
+            cls_b, pts_b = batch.labels(b)
+            observed = torch.nn.functional.interpolate(mask[b][None, None].float(), size=shape, mode="bilinear")[0, 0] >= 0.5
+            observed = observed.float() if masked else torch.ones(shape)
+            dice = rendered_dice_loss(pred[layer, b, [i for i, _ in rows]], pts_b, cls_b == 1, [g for _, g in rows], observed, shape)
+            total += float(dice.detach().sum())
+        assert float(losses.terms[f"d{layer}.dice"]) == pytest.approx(2.0 * total / max(num_pos, 1), rel=1e-5)
+    assert float(losses.terms["d1.dice"]) > 0.0 and float(losses.terms["d0.dice"]) > 0.0
+    (grad,) = torch.autograd.grad(MapCriterion(cfg)(outputs, batch, per_layer).total, pred)
+    assert float(grad[1, 1].abs().sum()) == 0.0  # layer 1 of sample 1 has no positives
+    assert float(grad[0, 1, 0].abs().sum()) > 0.0  # the o2m query of layer 0, sample 1
+
+
 def test_criterion_per_layer_and_no_labels():
     pred = torch.rand(2, 1, 4, 5, 2, requires_grad=True)
     outputs = _outputs(pred, torch.zeros(2, 1, 4, 3))

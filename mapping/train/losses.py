@@ -102,10 +102,12 @@ def depth_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def _resized_mask(mask: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    """(..., h, w) bool mask -> (..., H, W) float 0/1 at `shape` (bilinear, then >= 0.5)."""
     if tuple(mask.shape[-2:]) == tuple(shape):
         return mask.float()
-    m = F.interpolate(mask[None, None].float(), size=shape, mode="bilinear", align_corners=False)[0, 0]
-    return (m >= 0.5).float()
+    lead = mask.shape[:-2]
+    m = F.interpolate(mask.reshape(-1, 1, *mask.shape[-2:]).float(), size=shape, mode="bilinear", align_corners=False)
+    return (m >= 0.5).float().reshape(*lead, *shape)
 
 
 class MapCriterion:
@@ -121,9 +123,17 @@ class MapCriterion:
             raise ValueError(f"matchings must have one entry per decoder layer ({layers}), got {got}")
         c = self.cfg
         terms: dict[str, torch.Tensor] = {}
+        positives = []
+        label_classes = batch.label_classes.cpu().numpy()  # once, not once per layer (a device sync)
         for layer, layer_matchings in enumerate(matchings):
-            for name, value in self._map_losses(outputs, layer, batch, layer_matchings).items():
+            layer_terms, layer_positives = self._map_losses(outputs, layer, batch, label_classes, layer_matchings)
+            positives.append(layer_positives)
+            for name, value in layer_terms.items():
                 terms[f"d{layer}.{name}"] = value
+        if c.dice_weight > 0:
+            dice = self._dice(outputs, batch, positives)
+            for layer, (_, _, _, num_pos) in enumerate(positives):
+                terms[f"d{layer}.dice"] = c.dice_weight * dice[layer] / num_pos
         last = outputs.num_layers - 1
         for name in [k.split(".", 1)[1] for k in terms if k.startswith(f"d{last}.")]:
             terms[name] = terms[f"d{last}.{name}"]
@@ -148,21 +158,24 @@ class MapCriterion:
             n = self.reduce_mean(n)
         return n.clamp(min=1.0)
 
-    def _map_losses(self, outputs: MapOutputs, layer: int, batch: Batch, matchings: Sequence[Matching]) -> dict:
+    def _map_losses(
+        self, outputs: MapOutputs, layer: int, batch: Batch, label_classes: np.ndarray, matchings: Sequence[Matching]
+    ) -> tuple[dict[str, torch.Tensor], tuple]:
+        """One layer's focal / point / direction terms, and its positives (sample, query and
+        label group of every matched query, N_pos) for the Dice pass over all layers."""
         c = self.cfg
         logits = outputs.cls_logits[layer].float()  # (B, Q, C)
         points = outputs.points[layer].float()  # (B, Q, L, 2)
         bsz, q, _ = logits.shape
         dev = logits.device
-        label_classes = batch.label_classes.cpu().numpy()
         cls_weight = np.ones((bsz, q), np.float32)
         o2o_b, o2o_i, o2o_j, pos_b, pos_i, pos_c = [], [], [], [], [], []
-        groups: list[list[tuple[int, ...]]] = [[] for _ in range(bsz)]
+        groups: list[tuple[int, ...]] = []  # labels of each positive, parallel to pos_b / pos_i
         for b, m in enumerate(matchings):
             for i, group in enumerate(m.result.label_groups()):
                 if group:
                     pos_b.append(b), pos_i.append(i), pos_c.append(int(label_classes[b, group[0]]))
-                    groups[b].append(group)
+                    groups.append(group)
             o2o = m.result.o2o
             matched = np.flatnonzero(o2o >= 0)
             o2o_b += [b] * len(matched)
@@ -193,28 +206,40 @@ class MapCriterion:
             else:
                 d = direction_loss_self(points[pb, pi])
             out["dir"] = c.dir_weight * d.sum() / num_pos
-        if c.dice_weight > 0:
-            out["dice"] = c.dice_weight * self._dice(points, batch, pos_b, pos_i, groups) / num_pos
         # keep the point branch in the graph without any match (DDP expects every output used)
         out["pts"] = out["pts"] + 0.0 * points.sum()
-        return out
+        return out, (pos_b, pos_i, groups, num_pos)
 
-    def _dice(self, points, batch: Batch, pos_b, pos_i, groups) -> torch.Tensor:
+    def _dice(self, outputs: MapOutputs, batch: Batch, positives: Sequence[tuple]) -> torch.Tensor:
+        """(layers,) summed masked Dice of every layer's matched queries against the union of
+        their labels. All layers and samples go through one pass: one raster launch for the
+        matched predictions, one for the labels (rendered once, not once per layer), one
+        union and one Dice reduction, with no host synchronisation.
+
+        Label rows are the padded (B * G) label tensor's: collate pads each sample's labels
+        at the end, so label j of batch.labels(b) is row b * G + j (the padding rows are
+        rendered too, and never referenced)."""
         c = self.cfg
-        total = points.new_zeros(())
-        polygon_ids = torch.tensor(sorted(POLYGON_CLASSES), device=points.device)
-        for b in range(points.shape[0]):
-            rows = [i for bb, i in zip(pos_b, pos_i) if bb == b]
-            if not rows:
-                continue
-            classes, label_uv = batch.labels(b)
-            if c.dice_masked:
-                observed = _resized_mask(batch.bev_mask[b], c.dice_shape)
-            else:  # naive training: the label's unobserved cells count as empty
-                observed = points.new_ones(c.dice_shape)
-            loss = rendered_dice_loss(
-                points[b, rows], label_uv.float(), torch.isin(classes, polygon_ids), groups[b], observed,
-                c.dice_shape, c.tau_line, c.tau_polygon,
-            )  # fmt: skip
-            total = total + loss.sum()
-        return total
+        num_labels = batch.label_classes.shape[1]
+        rows_layer, rows_b, rows_i, groups = [], [], [], []
+        for layer, (pos_b, pos_i, layer_groups, _) in enumerate(positives):
+            for b, i, group in zip(pos_b, pos_i, layer_groups):
+                rows_layer.append(layer), rows_b.append(b), rows_i.append(i)
+                groups.append(tuple(b * num_labels + j for j in group))
+        points = outputs.points
+        per_layer = points.new_zeros(outputs.num_layers, dtype=torch.float32)
+        if not groups:
+            return per_layer
+        dev = points.device
+        li, bi, qi = (torch.tensor(v, dtype=torch.long, device=dev) for v in (rows_layer, rows_b, rows_i))
+        classes = batch.label_classes.reshape(-1)
+        polygon_ids = torch.tensor(sorted(POLYGON_CLASSES), device=classes.device)
+        if c.dice_masked:
+            observed = _resized_mask(batch.bev_mask, c.dice_shape)[bi]
+        else:  # naive training: the label's unobserved cells count as empty
+            observed = points.new_ones(c.dice_shape, dtype=torch.float32)
+        loss = rendered_dice_loss(
+            points[li, bi, qi].float(), batch.label_points.reshape(-1, *batch.label_points.shape[2:]).float(),
+            torch.isin(classes, polygon_ids), groups, observed, c.dice_shape, c.tau_line, c.tau_polygon,
+        )  # fmt: skip
+        return per_layer.index_add(0, li, loss)

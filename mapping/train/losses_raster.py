@@ -44,9 +44,9 @@ def union_rasters(rasters: torch.Tensor, groups: Sequence[Sequence[int]]) -> tor
     pairs = [(p, j) for p, group in enumerate(groups) for j in group]
     if not pairs:
         return out
-    index = torch.tensor(pairs, dtype=torch.long, device=rasters.device)
-    if int(index[:, 1].max()) >= rasters.shape[0] or int(index[:, 1].min()) < 0:
+    if not all(0 <= j < rasters.shape[0] for _, j in pairs):  # on the host: no device sync
         raise ValueError(f"groups reference labels outside 0..{rasters.shape[0] - 1}")
+    index = torch.tensor(pairs, dtype=torch.long, device=rasters.device)
     src = rasters[index[:, 1]].flatten(1)
     # rasters are >= 0, so including the zero init in the max is exact
     out.view(len(groups), -1).scatter_reduce_(0, index[:, :1].expand_as(src), src, "amax", include_self=True)
