@@ -5,11 +5,12 @@
 # decoder of 2 layers x 30 queries, BEV at 1 m), trained 48 epochs (7920 steps) per run.
 #   python scripts/report.py report=gpu
 #   python scripts/report.py report=gpu "report.train_common=[model=r50,data.image_scale=2.0]"  # another model
-# Budget (estimated; the preset has not run end to end on a GPU): label generation ~10-20 min (36 groups
-# of ~200 images x 2 epochs; the reconstruction step runs 92 it/s at 2 M surfels on an H100, RESULTS.md,
-# plus BEV + post), 18 training runs of 7920 steps at ~40-120 ms (an estimate: the tiny model's GPU
-# step is unmeasured; mask-aware adds the host assignment) ~5-15 min each, Tab. S1's 10 variants
-# re-render / re-post only.
+# Budget (estimated from measured parts; the preset has not run end to end on a GPU): label generation
+# ~10-20 min (36 groups of ~200 images x 2 epochs; the reconstruction step runs 92 it/s at 2 M surfels
+# on an H100, RESULTS.md, plus BEV + post), 18 training runs (run one after another) of 7920 steps at
+# 80-100 ms (the mask-aware multi-trip step alone on an H200: 79-103 ms; 121-190 ms with seven runs
+# side by side on an H100, docs/perf/train_results.md) ~11-14 min each, ~3.5-4 h in all; Tab. S1's
+# 10 variants re-render / re-post only.
 # Tab. 1 / S1 read the val keyframes (paper: validation set), Fig. 5 the train ones.
 defaults:
   - report_schema
