@@ -6,7 +6,8 @@
     python scripts/report.py report=gpu report.out_dir=/tmp/results
 
 Runs what is missing (scripts/train.py and scripts/make_pseudolabels.py as subprocesses with
-explicit overrides, one at a time, in <report.runs_dir>/<preset>/<run>-<hash>/), collects the
+explicit overrides, in <report.runs_dir>/<preset>/<run>-<hash>/: label runs one at a time and
+first, then up to report.parallel training runs side by side), collects the
 finished ones and writes Tab. 1, 2, 3, S1 and Fig. 5, 7 as markdown + PNG into report.out_dir
 (default docs/results/<preset>/). A rerun reuses every finished run; an interrupted run resumes
 (training from its last checkpoint, labels from their cached stages). Presets: conf/report/.

@@ -6,6 +6,8 @@ import json
 import re
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,7 @@ from mapping.conventions import EVAL_THRESHOLDS_M, MAP_CLASS_NAMES
 from mapping.eval.chamfer_ap import ChamferApResult
 from mapping.report.build import build_report, write_report
 from mapping.report.config import CurveConfig, ReportConfig, Row, RunSpec
-from mapping.report.runs import execute, launch, plan, resolve_overrides
+from mapping.report.runs import Outcome, execute, launch, plan, resolve_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -140,6 +142,75 @@ def test_failed_launch_is_recorded(tmp_path):
     assert out.status == "failed" and out.message.startswith("exit 1; log: ")
     record = json.loads((planned["gt"].folder / "run.json").read_text())
     assert record["returncode"] == 1 and record["status"] == "failed" and record["command"][1] == "scripts/train.py"
+
+
+class FakeLauncher:
+    """Stands in for launch: records which runs overlap, finishes each run by writing its done
+    file. A training run waits (up to 2 s) until `want` runs are in flight, so a scheduler that
+    allows them side by side shows it without depending on timing luck."""
+
+    def __init__(self, want: int = 1, fail: tuple[str, ...] = ()):
+        self.want, self.fail = want, fail
+        self.lock = threading.Condition()
+        self.active: set[str] = set()
+        self.events: list[tuple[str, str, frozenset]] = []  # (start / end, id, runs in flight then)
+
+    def __call__(self, run, planned, timeout_s):
+        with self.lock:
+            self.active.add(run.id)
+            self.events.append(("start", run.id, frozenset(self.active)))
+            self.lock.notify_all()
+            if run.script == "train":
+                self.lock.wait_for(lambda: len(self.active) >= self.want, timeout=2.0)
+        time.sleep(0.01)
+        if run.id not in self.fail:
+            run.done_file.parent.mkdir(parents=True, exist_ok=True)
+            run.done_file.write_text(json.dumps({"store": f"/stores/{run.id}"}))
+        with self.lock:
+            self.active.discard(run.id)
+            self.events.append(("end", run.id, frozenset(self.active)))
+        status = "failed" if run.id in self.fail else "ran"
+        return Outcome(run.id, status, 0.01)
+
+
+@pytest.mark.parametrize("parallel", [1, 2, 3])
+def test_execute_runs_training_side_by_side_after_the_label_runs(tmp_path, parallel):
+    runs = {f"t{i}": RunSpec("train", (f"train.seed={i}",)) for i in range(4)}
+    cfg = small_preset(runs={**small_preset().runs, **runs}, parallel=parallel)
+    planned = plan(cfg, tmp_path)
+    fake = FakeLauncher(want=parallel, fail=("lost",))
+    outcomes = execute(planned, run_missing=True, log=lambda s: None, parallel=parallel, launcher=fake)
+    assert list(outcomes) == list(planned)
+    assert outcomes["lost"].status == "failed" and outcomes["gt"].status == "ran"
+    starts = [e for e in fake.events if e[0] == "start"]
+    labels = {r for r, p in planned.items() if p.script == "labels"}
+    ended: set[str] = set()
+    for kind, run_id, active in fake.events:
+        if kind == "end":
+            ended.add(run_id)
+            continue
+        assert len(active) <= parallel
+        if run_id in labels:
+            assert active == {run_id}  # a label run runs alone
+        else:
+            assert labels <= ended  # training only after every label run
+        assert set(planned[run_id].deps) <= ended  # semisup_* after their pre-training run
+    assert max(len(a) for _, _, a in starts) == parallel
+    if parallel == 1:
+        assert [r for _, r, _ in starts] == [r for r in planned if r in {x for _, x, _ in starts}]
+    assert len(starts) == len(planned)  # lost failed, but nothing depends on it
+
+
+def test_execute_blocks_the_dependents_of_a_failed_run(tmp_path):
+    planned = plan(small_preset(parallel=2), tmp_path)
+    fake = FakeLauncher(want=1, fail=("pre",))
+    outcomes = execute(planned, run_missing=True, log=lambda s: None, parallel=2, launcher=fake)
+    assert outcomes["pre"].status == "failed"
+    assert {outcomes[r].status for r in ("semisup_f0.5", "semisup_f1")} == {"blocked"}
+    assert "needs pre" in outcomes["semisup_f1"].message
+    assert not any(r.startswith("semisup") for _, r, _ in fake.events)
+    with pytest.raises(ValueError, match="report.parallel must be >= 1"):
+        small_preset(parallel=0)
 
 
 # ---------------------------------------------------------------- collection and tables

@@ -16,6 +16,7 @@ defaults:
   - _self_
 
 name: cpu_default
+parallel: 1  # two cores: one run at a time
 common:
   - device=cpu
   - recon=cpu

@@ -7,10 +7,12 @@
 #   python scripts/report.py report=gpu "report.train_common=[model=r50,data.image_scale=2.0]"  # another model
 # Budget (estimated from measured parts; the preset has not run end to end on a GPU): label generation
 # ~10-20 min (36 groups of ~200 images x 2 epochs; the reconstruction step runs 92 it/s at 2 M surfels
-# on an H100, RESULTS.md, plus BEV + post), 18 training runs (run one after another) of 7920 steps at
-# 80-100 ms (the mask-aware multi-trip step alone on an H200: 79-103 ms; 121-190 ms with seven runs
-# side by side on an H100, docs/perf/train_results.md) ~11-14 min each, ~3.5-4 h in all; Tab. S1's
-# 10 variants re-render / re-post only.
+# on an H100, RESULTS.md, plus BEV + post; Tab. S1's 10 variants re-render / re-post only), then 17
+# training runs of ~7920 steps, 6 side by side (`parallel`): the tiny model's step is host-bound,
+# 121-190 ms with seven runs side by side on an H100 (16 cores) against 79-103 ms for the mask-aware
+# multi-trip run alone on an H200 (docs/perf/train_results.md), so ~16-25 min per run and three
+# waves (Fig. 7's fine-tuning waits for multitrip) ~1-1.5 h; about 1.5 h in all (one run at a
+# time: ~3.5-4 h).
 # Tab. 1 / S1 read the val keyframes (paper: validation set), Fig. 5 the train ones.
 defaults:
   - report_schema
@@ -18,6 +20,7 @@ defaults:
 
 name: gpu
 runs_dir: ${data_root}/report
+parallel: 6  # training runs side by side on the one GPU (label runs always alone, first)
 common:
   - device=cuda
   - recon=default
@@ -35,7 +38,7 @@ train_common:
   - model.decoder.layers=2
   - model.decoder.num_queries=30
   - model.decoder.dropout=0.0
-  - data.num_workers=4
+  - data.num_workers=2  # x 6 runs side by side: 18 processes on a 16-core host
 runs:
   labels_single: {script: labels}
   labels_multi: {script: labels, overrides: [recon.multi_trip=true]}

@@ -118,7 +118,7 @@ def build_report(cfg: ReportConfig, runs_root: str | Path, out_dir: str | Path,
     planned = plan(cfg, runs_root)
     log(f"[report] {cfg.name}: {len(planned)} runs, {sum(r.finished for r in planned.values())} finished, "
         f"under {Path(runs_root) / cfg.name}")  # fmt: skip
-    outcomes = execute(planned, cfg.run_missing, cfg.timeout_s, log)
+    outcomes = execute(planned, cfg.run_missing, cfg.timeout_s, log, cfg.parallel)
     path = write_report(cfg, planned, outcomes, Path(out_dir), time.perf_counter() - t0)
     bad = {i: o for i, o in outcomes.items() if o.status in ("failed", "blocked", "missing")}
     for i, o in bad.items():

@@ -96,6 +96,7 @@ class ReportConfig:
     runs_dir: str = "data/report"  # run folders: <runs_dir>/<name>/<id>-<hash of its overrides>
     run_missing: bool = True  # False: collect finished runs only, report the rest as missing
     timeout_s: int = 0  # per run; 0: none
+    parallel: int = 1  # training runs launched side by side (label runs always run alone, first)
     common: tuple[str, ...] = ()  # overrides of every run (world, device, data_root, recon preset)
     train_common: tuple[str, ...] = ()  # of every training run (model, epochs, batch)
     labels_common: tuple[str, ...] = ()  # of every label run
@@ -120,3 +121,4 @@ class ReportConfig:
         for run_id in self.runs:
             _check(bool(_ID.match(run_id)), f"report.runs: run id {run_id!r} must match [A-Za-z0-9_.-]+")
         _check(self.timeout_s >= 0, f"report.timeout_s must be >= 0, got {self.timeout_s}")
+        _check(self.parallel >= 1, f"report.parallel must be >= 1, got {self.parallel}")

@@ -19,6 +19,7 @@ import re
 import subprocess
 import sys
 import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,7 +163,11 @@ def resolve_overrides(run: PlannedRun, planned: dict[str, PlannedRun]) -> list[s
             return str(dep.folder)
         if not dep.finished:
             raise ValueError(f"run {run.id}: {m.group(0)} needs the finished label run {dep.folder}")
-        return str(read_json(dep.done_file)["store"])
+        record = read_json(dep.done_file)
+        store = record.get("store") if isinstance(record, dict) else None
+        if not isinstance(store, str):
+            raise ValueError(f"run {run.id}: {dep.done_file} has no 'store' (the label store path) for {m.group(0)}")
+        return store
 
     return [_REF.sub(sub, o) for o in run.overrides]
 
@@ -201,20 +206,57 @@ def launch(run: PlannedRun, planned: dict[str, PlannedRun], timeout_s: int = 0, 
     return Outcome(run.id, "failed", seconds, f"{why}; log: {run.folder / 'run.log'}")
 
 
-def execute(planned: dict[str, PlannedRun], run_missing: bool, timeout_s: int = 0, log=print) -> dict[str, Outcome]:
-    """Launch the unfinished runs in order (when run_missing); runs after a failed dependency are blocked."""
+def execute(
+    planned: dict[str, PlannedRun], run_missing: bool, timeout_s: int = 0, log=print, parallel: int = 1, launcher=launch
+) -> dict[str, Outcome]:
+    """Launch the unfinished runs (when run_missing); runs after a failed dependency are blocked.
+
+    Up to `parallel` training runs go side by side (one GPU shared by small models: the tiny
+    model's step is host-bound, so runs in parallel add throughput). A label run runs alone,
+    and a training run starts only after every label run before it in the plan has ended: a
+    label run fills the reconstruction / label caches that later runs (and `data.label_store:
+    auto`) reuse, and two processes must not build the same cache at once. Runs start in
+    plan order as they become free, so `parallel: 1` is the plain sequence.
+    """
+    if parallel < 1:
+        raise ValueError(f"report.parallel must be >= 1, got {parallel}")
+    order = list(planned)
     out: dict[str, Outcome] = {}
-    for run_id, run in planned.items():
-        bad = [d for d in run.deps if out[d].status in ("failed", "blocked", "missing")]
-        if run.finished:
-            out[run_id] = Outcome(run_id, "finished")
-        elif bad:
-            out[run_id] = Outcome(run_id, "blocked", message=f"needs {', '.join(bad)}")
-        elif not run_missing:
-            out[run_id] = Outcome(run_id, "missing", message=f"no {run.done_file}")
-        else:
-            log(f"[report] running {run_id}: {' '.join(command(run, planned))}")
-            out[run_id] = launch(run, planned, timeout_s)
-            o = out[run_id]
-            log(f"[report] {run_id}: {o.status} in {o.seconds:.0f} s {o.message}".rstrip())
-    return out
+    running: dict[Future, str] = {}
+
+    def startable(run_id: str) -> bool:
+        run = planned[run_id]
+        if any(d not in out for d in run.deps):
+            return False
+        busy = [planned[r].script for r in running.values()]
+        if run.script == "labels":
+            return not busy
+        earlier = order[: order.index(run_id)]
+        labels_left = any(planned[r].script == "labels" and r not in out for r in earlier)
+        return "labels" not in busy and not labels_left and len(busy) < parallel
+
+    with ThreadPoolExecutor(max_workers=parallel) as pool:
+        while len(out) < len(order):
+            for run_id in [r for r in order if r not in out and r not in running.values()]:
+                run = planned[run_id]
+                if any(d not in out for d in run.deps):
+                    continue
+                bad = [d for d in run.deps if out[d].status in ("failed", "blocked", "missing")]
+                if run.finished:
+                    out[run_id] = Outcome(run_id, "finished")
+                elif bad:
+                    out[run_id] = Outcome(run_id, "blocked", message=f"needs {', '.join(bad)}")
+                elif not run_missing:
+                    out[run_id] = Outcome(run_id, "missing", message=f"no {run.done_file}")
+                elif startable(run_id):
+                    log(f"[report] running {run_id}: {' '.join(command(run, planned))}")
+                    running[pool.submit(launcher, run, planned, timeout_s)] = run_id
+            if not running:
+                if len(out) < len(order):  # unreachable for a plan in dependency order
+                    raise RuntimeError(f"report: no run can start; left: {[r for r in order if r not in out]}")
+                break
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                o = out[running.pop(fut)] = fut.result()
+                log(f"[report] {o.id}: {o.status} in {o.seconds:.0f} s {o.message}".rstrip())
+    return {r: out[r] for r in order}
