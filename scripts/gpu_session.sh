@@ -43,14 +43,21 @@ case $phase in
     # are built here). One probe epoch of the slowest run (mask-aware multi-trip, alone) sizes the schedule
     # so that the runs, trained side by side on the one GPU, finish within BUDGET_S seconds (FACTOR: assumed
     # slow-down of a run among the others). Every run checkpoints each epoch: one cut short resumes when
-    # the phase is started again on the same machine (RESUME=1 skips the simulation and the probe).
+    # the phase is started again on the same machine (RESUME=1 skips the simulation and the probe;
+    # EPOCHS=n skips the probe and trains n epochs). The device tool returns only a few files per call,
+    # so the runs' reports and logs come back as one archive, $OUT/experiments_s<seed>.tgz.
     source .gpu_extras/setup.sh
     budget=${BUDGET_S:-400}
     factor=${FACTOR:-3}
     exps=(${EXPS:-demo naive_multi multitrip ablation/r2_tau30 ablation/r3_render_dir ablation/r4_pv_seg singletrip})
     common=(recon=cpu device=${DEVICE:-cuda} data.num_workers=2 train.checkpoint_every=1 seed=${SEED:-0})
+    mkdir -p data/runs
     if [ "${RESUME:-0}" != 1 ]; then
       run simulate python scripts/simulate.py device=cuda
+    fi
+    if [ -n "${EPOCHS:-}" ]; then
+      echo "$EPOCHS" > data/runs/gpu_epochs.txt
+    elif [ "${RESUME:-0}" != 1 ]; then
       run probe timeout 150 python scripts/train.py "+exp=[demo,multitrip]" "${common[@]}" train.epochs=1 \
           train.resume=false train.name=gpu_probe train.log_dir=data/runs/gpu_probe
       python -c "import json; s = json.load(open('data/runs/gpu_probe/report.json'))['seconds']; \
@@ -68,7 +75,8 @@ print(max(${MIN_EPOCHS:-4}, min(${MAX_EPOCHS:-60}, int($budget / ($factor * s)))
     for exp in "${exps[@]}"; do
       name=gpu_${exp##*/}_s${SEED:-0}
       mkdir -p "$OUT/runs/$name" && cp data/runs/$name/report.{json,md} "$OUT/runs/$name/" 2>/dev/null
-      echo "=== $name"; tail -n 3 "$OUT/train_$name.log"
+      mv "$OUT/train_$name.log" "$OUT/runs/$name/train.log"
+      echo "=== $name"; tail -n 3 "$OUT/runs/$name/train.log"
     done
     python - "$OUT/runs" <<'PY'
 import pathlib, sys
@@ -84,6 +92,7 @@ for folder in sorted(p.parent for p in pathlib.Path(sys.argv[1]).glob("*/report.
                    for mode, a in (("full", r.full), ("observed", r.observed)) if a is not None)
     print(folder.name, r.train_samples, r.steps, f"{r.seconds:.0f}s", f"{r.step_seconds * 1e3:.0f}ms", aps)
 PY
+    tar czf "$OUT/experiments_s${SEED:-0}.tgz" -C "$OUT" runs && rm -rf "$OUT/runs"
     ;;
   extras)
     source .gpu_extras/setup.sh
