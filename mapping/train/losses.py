@@ -214,7 +214,8 @@ class MapCriterion:
         """(layers,) summed masked Dice of every layer's matched queries against the union of
         their labels. All layers and samples go through one pass: one raster launch for the
         matched predictions, one for the labels (rendered once, not once per layer), one
-        union and one Dice reduction, with no host synchronisation.
+        union and one Dice reduction: a fixed handful of host-device round trips (index
+        uploads, the raster's input check) instead of a dozen per (layer, sample).
 
         Label rows are the padded (B * G) label tensor's: collate pads each sample's labels
         at the end, so label j of batch.labels(b) is row b * G + j (the padding rows are
