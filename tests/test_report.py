@@ -105,6 +105,31 @@ def test_plan_orders_keys_and_generates_the_curve(tmp_path):
     assert folders == [f"train.log_dir={folder}", f"hydra.run.dir={folder}/hydra"]
 
 
+def test_equal_steps_control_curve(tmp_path):
+    curve = CurveConfig(fractions=(0.5, 1.0), pretrain="pre", gt_full_run="gt", base_epochs=4, scale_epochs=True,
+                        equal_steps_control=True)  # fmt: skip
+    cfg = small_preset(fig7=curve)
+    planned = plan(cfg, tmp_path / "runs")
+    assert {"gt_steps_f0.5", "gt_steps_f1"} <= set(planned)
+    ctl = planned["gt_steps_f1"]
+    assert ctl.deps == ("pre",) and list(planned).index("pre") < list(planned).index("gt_steps_f1")
+    assert ctl.overrides[-3:] == ("data.gt_fraction=1", "train.epochs=4",
+                                  "train.extend_by_steps_of={run:pre}/checkpoints/last.pt")  # fmt: skip
+    assert "train.init_from" not in " ".join(ctl.overrides)  # GT only: no pre-trained weights
+    _finish_fake_runs(planned)
+    fake_train_run(planned["gt_steps_f1"].folder, 0.29, 0.25, 0.34, samples=16)
+    outcomes = execute(planned, run_missing=False, log=lambda s: None)
+    assert outcomes["gt_steps_f0.5"].status == "missing"
+    md = write_report(cfg, planned, outcomes, tmp_path / "docs").read_text()
+    head = next(ln for ln in md.splitlines() if ln.startswith("| GT fraction |"))
+    assert "GT only, equal total steps | gain over it |" in head
+    # 100 %: GT-only 25.3, semi-supervised 30.0, equal-steps GT-only 29.3 -> +0.7 over it
+    assert _row(md, "| 100 % |")[1:7] == ["16", "25.3", "30.0", "+4.7", "29.3", "+0.7"]
+    assert _row(md, "| 50 % |")[5:7] == ["–", "–"]
+    assert "gt_steps_f1" in _row(md, "| 100 % |")[7]
+    assert len(_row(md, "| 0 % (pre-training only) |")) == len(_row(md, "| 100 % |"))
+
+
 def test_plan_errors(tmp_path):
     runs = small_preset().runs
     with pytest.raises(ValueError, match="reads run 'nope', which report.runs does not define"):

@@ -96,6 +96,26 @@ def test_resume_reproduces_the_uninterrupted_run(world, tiny_model, tmp_path):
     assert [h["step"] for h in run.state.history] == [2, 4]
 
 
+def test_extend_by_steps_of_adds_the_checkpoints_steps_as_whole_epochs(world, tiny_model, tmp_path):
+    pre = _trainer(world, tiny_model, epochs=2, log_dir=str(tmp_path / "pre"), max_steps=3)
+    pre.fit()
+    ckpt = tmp_path / "pre" / "checkpoints" / "last.pt"
+    assert pre.state.step == 3 and ckpt.is_file()
+    fresh = _trainer(world, tiny_model, epochs=1)
+    run = _trainer(world, tiny_model, epochs=1, log_dir=str(tmp_path / "run"), extend_by_steps_of=str(ckpt))
+    assert run.cfg.epochs == 1 + 2  # 3 steps at 2 steps an epoch: 2 more epochs
+    a, b, p = _params(fresh), _params(run), _params(pre)
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the other run's weights are not loaded
+    assert not all(torch.equal(p[k], b[k]) for k in p)
+    report = run.fit()
+    assert report.steps == 6 and report.epochs == 3
+    with pytest.raises(FileNotFoundError, match="train.extend_by_steps_of: no checkpoint file"):
+        _trainer(world, tiny_model, epochs=1, extend_by_steps_of=str(tmp_path / "missing.pt"))
+    torch.save({"model": {}}, tmp_path / "bare.pt")
+    with pytest.raises(ValueError, match="not a training checkpoint with a step count"):
+        _trainer(world, tiny_model, epochs=1, extend_by_steps_of=str(tmp_path / "bare.pt"))
+
+
 def test_fit_evaluates_logs_and_reports(world, tiny_model, tmp_path):
     loss = LossConfig(dir_mode="self", dir_weight=0.002)
     trainer = _trainer(world, tiny_model, epochs=2, eval_every=1, log_dir=str(tmp_path / "run"), loss=loss)

@@ -7,12 +7,12 @@
 #   python scripts/report.py report=gpu "report.train_common=[model=r50,data.image_scale=2.0]"  # another model
 # Budget (estimated from measured parts; the preset has not run end to end on a GPU): label generation
 # ~10-20 min (36 groups of ~200 images x 2 epochs; the reconstruction step runs 92 it/s at 2 M surfels
-# on an H100, RESULTS.md, plus BEV + post; Tab. S1's 10 variants re-render / re-post only), then 17
-# training runs of ~7920 steps, 6 side by side (`parallel`): the tiny model's step is host-bound,
-# 121-190 ms with seven runs side by side on an H100 (16 cores) against 79-103 ms for the mask-aware
-# multi-trip run alone on an H200 (docs/perf/train_results.md), so ~16-25 min per run and three
-# waves (Fig. 7's fine-tuning waits for multitrip) ~1-1.5 h; about 1.5 h in all (one run at a
-# time: ~3.5-4 h).
+# on an H100, RESULTS.md, plus BEV + post; Tab. S1's 10 variants re-render / re-post only), then 22
+# training runs, 6 side by side (`parallel`): 17 of ~7920 steps and Fig. 7's 5 equal-steps controls
+# of ~7920 + the pre-training's steps. The tiny model's step is host-bound: 121-190 ms with seven
+# runs side by side on an H100 (16 cores) against 79-103 ms for the mask-aware multi-trip run alone
+# on an H200 (docs/perf/train_results.md), so ~16-25 min per run and four waves (Fig. 7's runs wait
+# for multitrip) ~1.3-1.8 h; about 1.5-2 h in all (one run at a time: ~4.5-5 h).
 # Tab. 1 / S1 read the val keyframes (paper: validation set), Fig. 5 the train ones.
 defaults:
   - report_schema
@@ -99,3 +99,4 @@ fig7:
   base_epochs: 48  # each fine-tuning / GT-only run: round(48 / fraction) epochs, ~7920 optimiser steps
   scale_epochs: true
   base_checkpoint_every: 8
+  equal_steps_control: true  # GT-only runs that also train the pre-training's steps (gt_steps_f<f>)

@@ -20,7 +20,9 @@ from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json
 from mapping.report import figures, tables
 from mapping.report.collect import read_label_eval, read_train_result
 from mapping.report.config import ReportConfig
-from mapping.report.runs import SCRIPT_FILES, Outcome, PlannedRun, command, execute, fraction_tag, gt_only_run, plan
+from mapping.report.runs import (
+    SCRIPT_FILES, Outcome, PlannedRun, command, control_run, execute, fraction_tag, gt_only_run, plan,
+)
 
 
 def _status(o: Outcome) -> str:
@@ -101,14 +103,18 @@ def _curve_section(cfg: ReportConfig, runs: tables.Runs, out_dir: Path) -> list[
         r = runs.train(run_id)
         return r.full.mean if r else None
 
+    controls = [control_run(f) for f in curve.fractions] if curve.equal_steps_control else None
     figures.semisup_figure([p[0] for p in points], [mean(p[2]) for p in points], [mean(p[1]) for p in points],
-                           mean(curve.pretrain), out_dir / "fig7_semisup.png")  # fmt: skip
+                           mean(curve.pretrain), out_dir / "fig7_semisup.png",
+                           [mean(c) for c in controls] if controls else None)  # fmt: skip
     how = (f"epochs = round({curve.base_epochs} / fraction) (about equal optimiser steps)" if curve.scale_epochs
            else "the same epochs at every fraction")  # fmt: skip
+    control = (" The equal-steps GT-only runs also train the pre-training run's optimiser steps "
+               "(train.extend_by_steps_of), so they match pre-training + fine-tuning in steps." if controls else "")
     return ["## Fig. 7: semi-supervised training", "",
             f"Pre-trained run: `{curve.pretrain}`; fine-tuning and GT-only runs train on the GT of whole "
-            f"training trips (data.gt_fraction, nested subsets), {how}.", "",
-            "![Fig. 7](fig7_semisup.png)", "", tables.tab_curve(points, curve.pretrain, runs), ""]  # fmt: skip
+            f"training trips (data.gt_fraction, nested subsets), {how}.{control}", "",
+            "![Fig. 7](fig7_semisup.png)", "", tables.tab_curve(points, curve.pretrain, runs, controls), ""]  # fmt: skip
 
 
 def build_report(cfg: ReportConfig, runs_root: str | Path, out_dir: str | Path,

@@ -72,6 +72,9 @@ class CurveConfig:
     base_epochs: int = 0  # 0: leave train.epochs to the overrides
     scale_epochs: bool = False
     base_checkpoint_every: int = 0  # with scale_epochs: train.checkpoint_every = round(this / f); 0: not set
+    # a third curve: GT-only runs that also train the pre-training run's steps (train.extend_by_steps_of),
+    # so that both curves get as many optimiser steps in all (gt_steps_f<f>)
+    equal_steps_control: bool = False
 
     def __post_init__(self) -> None:
         _tuple(self, "fractions")

@@ -61,17 +61,23 @@ def semisup_figure(
     semisup: Sequence[float | None],
     pretrained: float | None,
     path: str | Path,
+    gt_equal_steps: Sequence[float | None] | None = None,
 ) -> Path:
-    """mAP values in [0, 1] per fraction (None: run missing, the point is left out)."""
+    """mAP values in [0, 1] per fraction (None: run missing, the point is left out); gt_equal_steps:
+    the equal-total-steps GT-only curve, drawn when given."""
     fig, ax = plt.subplots(figsize=(5.0, 3.4))
     x = np.asarray(fractions, float) * 100.0
-    for label, ys, marker in (("GT only", gt_only, "o"), ("pre-trained on pseudo-labels + GT", semisup, "s")):
+    series = [("GT only", gt_only, "o"), ("pre-trained on pseudo-labels + GT", semisup, "s")]
+    if gt_equal_steps is not None:
+        series.append(("GT only, equal total steps", gt_equal_steps, "^"))
+    for label, ys, marker in series:
         pts = [(xi, 100.0 * y) for xi, y in zip(x, ys) if y is not None]
         if pts:
             ax.plot(*zip(*pts), marker=marker, label=label)
     if pretrained is not None:
         ax.axhline(100.0 * pretrained, color="grey", linestyle="--", linewidth=1, label="pseudo-labels only (0 % GT)")
-    ax.set_ylim(bottom=0.0, top=max([1.0] + [100.0 * y for y in (*gt_only, *semisup, pretrained) if y is not None]) * 1.15)
+    values = (*gt_only, *semisup, *(gt_equal_steps or ()), pretrained)
+    ax.set_ylim(bottom=0.0, top=max([1.0] + [100.0 * y for y in values if y is not None]) * 1.15)
     ax.set_xscale("log")
     ax.set_xticks(x, [f"{v:g}" for v in x])
     ax.minorticks_off()

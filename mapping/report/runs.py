@@ -61,7 +61,8 @@ def fraction_tag(f: float) -> str:
 
 
 def curve_runs(cfg: ReportConfig) -> dict[str, RunSpec]:
-    """Fig. 7's generated runs: semisup_f<f> (from the pre-training run) and gt_f<f> per fraction."""
+    """Fig. 7's generated runs: semisup_f<f> (from the pre-training run) and gt_f<f> per fraction,
+    and gt_steps_f<f> with equal_steps_control."""
     curve = cfg.fig7
     if curve is None:
         return {}
@@ -77,7 +78,15 @@ def curve_runs(cfg: ReportConfig) -> dict[str, RunSpec]:
         out[f"semisup_f{fraction_tag(f)}"] = RunSpec("train", (*curve.semisup, frac, init, *epochs))
         if not (f == 1.0 and curve.gt_full_run):
             out[f"gt_f{fraction_tag(f)}"] = RunSpec("train", (*curve.gt_only, frac, *epochs))
+        if curve.equal_steps_control:
+            extend = f"train.extend_by_steps_of={{run:{curve.pretrain}}}/checkpoints/last.pt"
+            out[control_run(f)] = RunSpec("train", (*curve.gt_only, frac, *epochs, extend))
     return out
+
+
+def control_run(f: float) -> str:
+    """Fig. 7's equal-total-steps GT-only run at fraction f (report.fig7.equal_steps_control)."""
+    return f"gt_steps_f{fraction_tag(f)}"
 
 
 def gt_only_run(cfg: ReportConfig, f: float) -> str:
@@ -93,6 +102,8 @@ def referenced_runs(cfg: ReportConfig) -> list[tuple[str, str]]:
         need.append((cfg.fig7.pretrain, "train"))
         for f in cfg.fig7.fractions:
             need += [(f"semisup_f{fraction_tag(f)}", "train"), (gt_only_run(cfg, f), "train")]
+            if cfg.fig7.equal_steps_control:
+                need.append((control_run(f), "train"))
     return need
 
 

@@ -118,18 +118,29 @@ def tab_coverage(rows: Sequence[Row], runs: Runs, split: str) -> str:
     return "\n".join(lines)
 
 
-def tab_curve(points: Sequence[tuple[float, str, str]], pretrain: str, runs: Runs) -> str:
-    """Fig. 7's numbers: per GT fraction the GT-only and semi-supervised mAP (validation, full GT)."""
-    lines = ["| GT fraction | train samples | GT only | semi-supervised | gain | runs |", "|---:|---:|---:|---:|---:|---|"]
-    for f, semi_id, gt_id in points:
+def tab_curve(
+    points: Sequence[tuple[float, str, str]], pretrain: str, runs: Runs, controls: Sequence[str] | None = None
+) -> str:
+    """Fig. 7's numbers: per GT fraction the GT-only and semi-supervised mAP (validation, full GT);
+    with controls (one run id per point) also the equal-total-steps GT-only mAP and the gain over it."""
+    extra_head, extra_rule = (" GT only, equal total steps | gain over it |", "---:|---:|") if controls else ("", "")
+    lines = [f"| GT fraction | train samples | GT only | semi-supervised | gain |{extra_head} runs |",
+             f"|---:|---:|---:|---:|---:|{extra_rule}---|"]  # fmt: skip
+    for k, (f, semi_id, gt_id) in enumerate(points):
         semi, gt = runs.train(semi_id), runs.train(gt_id)
         n = (semi or gt).train_samples if (semi or gt) else None
         gain = f"{100 * (semi.full.mean - gt.full.mean):+.1f}" if semi and gt else DASH
+        extra, refs = "", f"{runs.ref(gt_id)}, {runs.ref(semi_id)}"
+        if controls:
+            ctl = runs.train(controls[k])
+            over = f"{100 * (semi.full.mean - ctl.full.mean):+.1f}" if semi and ctl else DASH
+            extra, refs = f" {pct(ctl.full.mean if ctl else None)} | {over} |", f"{refs}, {runs.ref(controls[k])}"
         lines.append(f"| {100 * f:g} % | {n if n is not None else DASH} | {pct(gt.full.mean if gt else None)} | "
-                     f"{pct(semi.full.mean if semi else None)} | {gain} | {runs.ref(gt_id)}, {runs.ref(semi_id)} |")
+                     f"{pct(semi.full.mean if semi else None)} | {gain} |{extra} {refs} |")  # fmt: skip
     pre = runs.train(pretrain)
-    lines.append(f"| 0 % (pre-training only) | {DASH} | {DASH} | {pct(pre.full.mean if pre else None)} | {DASH} | "
-                 f"{runs.ref(pretrain)} |")  # fmt: skip
+    blanks = f" {DASH} | {DASH} |" if controls else ""
+    lines.append(f"| 0 % (pre-training only) | {DASH} | {DASH} | {pct(pre.full.mean if pre else None)} | {DASH} |"
+                 f"{blanks} {runs.ref(pretrain)} |")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -168,6 +168,9 @@ class TrainConfig:
     checkpoint_every: int = 1  # epochs between checkpoints (the last epoch always)
     resume: bool = True  # continue from log_dir/checkpoints/last.pt when it exists
     init_from: Optional[str] = None  # model weights to start from (a checkpoint); fresh optimiser and schedule
+    # a checkpoint whose optimiser steps are added to this run's schedule, as whole epochs (its weights
+    # are not loaded): a GT-only control that trains as many steps as pre-training + fine-tuning
+    extend_by_steps_of: Optional[str] = None
     eval_batch_size: int = 2
     eval_max_predictions: int = 50  # MapTR's top-k over query x class scores
     loss: LossConfig = field(default_factory=LossConfig)

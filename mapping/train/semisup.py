@@ -111,6 +111,18 @@ def reusable_checkpoint(log_dir: str | Path, config: Mapping) -> Path | None:
     return ckpt
 
 
+def checkpoint_steps(path: str | Path, name: str = "train.extend_by_steps_of") -> int:
+    """The optimiser steps a Trainer checkpoint had taken (its state.step)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{name}: no checkpoint file at {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own checkpoints
+    step = ckpt.get("state", {}).get("step") if isinstance(ckpt, Mapping) else None
+    if not isinstance(step, int) or step < 0:
+        raise ValueError(f"{name}: {path} is not a training checkpoint with a step count (state.step)")
+    return step
+
+
 def load_pretrained_weights(model: nn.Module, path: str | Path, name: str = "train.init_from") -> dict:
     """Load a checkpoint's model weights into `model` (strict: same keys and shapes); returns its saved config.
 

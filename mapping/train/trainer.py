@@ -9,6 +9,8 @@ over warmup_iters (mmcv's CosineAnnealing + linear warm-up, as MapTR trains).
 
 train.init_from starts the model from another run's weights (semi-supervised fine-tuning);
 the optimiser, schedule and counters start fresh.
+train.extend_by_steps_of adds another run's optimiser steps to the schedule as whole epochs
+(a GT-only control with as many steps as pre-training + fine-tuning); its weights are not loaded.
 
 Files under train.log_dir (rank 0): tb/ (TensorBoard scalars), checkpoints/last.pt
 and epoch_<k>.pt, report.json and report.md. A checkpoint holds the model, optimiser,
@@ -24,7 +26,7 @@ import math
 import statistics
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -40,7 +42,7 @@ from mapping.train.dataset import Batch, MapDataset, collate
 from mapping.train.evaluation import evaluate, mean_ap_summary, predict
 from mapping.train.losses import Losses, MapCriterion
 from mapping.train.matching import Assigner
-from mapping.train.semisup import flatten_config, load_pretrained_weights
+from mapping.train.semisup import checkpoint_steps, flatten_config, load_pretrained_weights
 
 log = logging.getLogger("mapping.train")
 
@@ -148,6 +150,12 @@ class Trainer:
         pin = device.type == "cuda"
         n = train_set.cfg.num_workers
         self.loader, self.sampler = ddp.train_loader(train_set, cfg.batch_size, ctx, seed, collate, n, pin)
+        if cfg.extend_by_steps_of:  # an equal-total-steps control: the other run's steps as extra epochs
+            extra = -(-checkpoint_steps(cfg.extend_by_steps_of) // max(len(self.loader), 1))
+            cfg = self.cfg = replace(cfg, epochs=cfg.epochs + extra)
+            if ctx.is_main:
+                log.info("%d more epochs (%d in all): the steps of %s (train.extend_by_steps_of)",
+                         extra, cfg.epochs, cfg.extend_by_steps_of)  # fmt: skip
         self.optimizer = build_optimizer(self.model, cfg)
         self.total_steps = cfg.epochs * len(self.loader)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
