@@ -167,6 +167,11 @@ def test_failed_launch_is_recorded(tmp_path):
     assert out.status == "failed" and out.message.startswith("exit 1; log: ")
     record = json.loads((planned["gt"].folder / "run.json").read_text())
     assert record["returncode"] == 1 and record["status"] == "failed" and record["command"][1] == "scripts/train.py"
+    fake = tmp_path / "fake_python"
+    fake.write_text("#!/bin/sh\necho 'Traceback (most recent call last):'\necho 'ValueError: no samples left: coverage'\nexit 1\n")
+    fake.chmod(0o755)
+    out = launch(planned["lost"], planned, python=str(fake))
+    assert out.message.startswith("exit 1 (ValueError: no samples left: coverage); log: "), out.message
 
 
 class FakeLauncher:

@@ -214,7 +214,23 @@ def launch(run: PlannedRun, planned: dict[str, PlannedRun], timeout_s: int = 0, 
     if ok:
         return Outcome(run.id, "ran", seconds)
     why = f"exit {rc}" if rc != 0 else f"exit 0 but no {run.done_file.name}"
-    return Outcome(run.id, "failed", seconds, f"{why}; log: {run.folder / 'run.log'}")
+    error = _last_error(run.folder / "run.log")
+    return Outcome(run.id, "failed", seconds, f"{why}{f' ({error})' if error else ''}; log: {run.folder / 'run.log'}")
+
+
+_ERROR_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception): .+")
+
+
+def _last_error(log_path: Path, tail_bytes: int = 65536) -> str:
+    """The last 'SomeError: message' line of a run's log (a Python traceback's summary), or ''."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(max(0, f.seek(0, 2) - tail_bytes))
+            lines = f.read().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return ""
+    hits = [ln.strip() for ln in lines if _ERROR_LINE.match(ln.strip())]
+    return hits[-1][:300] if hits else ""
 
 
 def execute(
