@@ -3,6 +3,7 @@ out_dir: null
 runs_dir: /work/main/data/report
 run_missing: true
 timeout_s: 0
+parallel: 2
 common:
 - device=cpu
 - recon=cpu
@@ -205,6 +206,7 @@ fig7:
   base_epochs: 14
   scale_epochs: true
   base_checkpoint_every: 7
+  equal_steps_control: true
 tab1_split: val
 tab_s1_split: val
 fig5_split: train
