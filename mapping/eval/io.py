@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.conventions import MAP_CLASS_NAMES
-from mapping.data.io import atomic_write_bytes, temp_sibling
+from mapping.data.io import atomic_file, atomic_write_bytes
 from mapping.data.records import MapElement, VectorMap
 from mapping.eval.chamfer_ap import ScoredElement
 from mapping.geometry import BevMask, grid_for_mask
@@ -113,40 +113,29 @@ def load_masks(path: str | os.PathLike) -> dict[str, BevMask]:
     return out
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
-
-
 def save_predictions(path: str | os.PathLike, predictions: Mapping[str, Sequence[ScoredElement]]) -> None:
     data = {
         t: [{"cls": int(e.cls), "points": e.points.tolist(), "score": float(e.score)} for e in els]
         for t, els in predictions.items()
     }
-    _write_atomic(Path(path), json.dumps(data))
+    atomic_write_bytes(path, json.dumps(data).encode())
 
 
 def save_ground_truth(path: str | os.PathLike, ground_truth: Mapping[str, VectorMap]) -> None:
     data = {
         t: [{"cls": int(e.cls), "points": e.points.tolist()} for e in vm.elements] for t, vm in ground_truth.items()
     }
-    _write_atomic(Path(path), json.dumps(data))
+    atomic_write_bytes(path, json.dumps(data).encode())
 
 
 def save_masks(path: str | os.PathLike, masks: Mapping[str, BevMask | np.ndarray]) -> None:
     arrays = {t: np.asarray(m.mask if isinstance(m, BevMask) else m, dtype=bool) for t, m in masks.items()}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_sibling(path)
-    try:
-        with open(tmp, "wb") as f:  # a file object: savez adds no ".npz" to the name
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_file(path) as f:  # a file object: savez adds no ".npz" to the name
+        np.savez_compressed(f, **arrays)
 
 
 def write_results(json_path: str | os.PathLike, results: Mapping[str, dict], md_path=None, markdown: str = "") -> None:
     """The evaluator's outputs: {mode: result dict} as JSON, and the markdown table."""
-    _write_atomic(Path(json_path), json.dumps(results, indent=2) + "\n")
+    atomic_write_bytes(json_path, (json.dumps(results, indent=2) + "\n").encode())
     if md_path is not None:
-        _write_atomic(Path(md_path), markdown)
+        atomic_write_bytes(md_path, markdown.encode())

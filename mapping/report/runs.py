@@ -251,10 +251,8 @@ def execute(
     out: dict[str, Outcome] = {}
     running: dict[Future, str] = {}
 
-    def startable(run_id: str) -> bool:
+    def startable(run_id: str) -> bool:  # its dependencies have ended (checked by the caller)
         run = planned[run_id]
-        if any(d not in out for d in run.deps):
-            return False
         busy = [planned[r].script for r in running.values()]
         if run.script == "labels":
             return not busy
