@@ -17,7 +17,6 @@ when complete, so an interrupted run resumes at the first missing trip.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +37,7 @@ def _remap_key(cfg: ReconConfig) -> dict:
 
 
 def segmentation_root(store: WorldStore, seg_cfg: SegmenterConfig, recon_cfg: ReconConfig, data_root) -> Path:
-    key = {"version": SEG_CACHE_VERSION, "segmenter": dataclasses.asdict(seg_cfg), "remap": _remap_key(recon_cfg)}
+    key = {"version": SEG_CACHE_VERSION, "segmenter": seg_cfg.cache_dict(), "remap": _remap_key(recon_cfg)}
     return Path(data_root) / "segmentations" / store.name / f"{seg_cfg.kind}-{config_hash(key)}"
 
 
@@ -48,6 +47,12 @@ def remap_params(cfg: ReconConfig, camera: str, width: int) -> tuple[int, float]
     return dilation, cfg.rear_mask_fraction if camera in cfg.rear_cameras else 0.0
 
 
+def true_camera_pose(frame, camera) -> np.ndarray:
+    """(4, 4) where the camera really was: the true ego pose where the data has one (synthetic worlds)."""
+    ego = frame.ego_to_world_true if frame.ego_to_world_true is not None else frame.pose_of(camera.name)
+    return ego @ camera.cam_to_ego
+
+
 def segment_image(store: WorldStore, trip: Trip, frame, camera, segmenter, cfg: ReconConfig) -> np.ndarray:
     """(H, W) uint8 road classes of one stored image."""
     name = camera.name
@@ -55,7 +60,8 @@ def segment_image(store: WorldStore, trip: Trip, frame, camera, segmenter, cfg: 
     label = read_image(store.path(frame.labels[name]), rgb=False) if name in frame.labels else None
     depth = read_depth(store.path(frame.depths[name])) if name in frame.depths else None
     request = SegmentRequest(rgb, f"{frame.token}/{name}", label, depth, night=trip.time_of_day == "night",
-                             image_path=frame.images[name])
+                             image_path=frame.images[name], intrinsics=camera.intrinsics,
+                             cam_to_world=true_camera_pose(frame, camera), location=trip.location)
     dilation, bottom = remap_params(cfg, name, rgb.shape[1])
     return remap_to_road(segmenter.segment(request), dilation, bottom)
 

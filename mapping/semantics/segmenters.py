@@ -16,21 +16,29 @@ the way real networks err, so that every later stage meets realistic label noise
 - false blobs of wrong ground classes appear;
 - movable-object masks are dilated.
 
-strength = 0 returns the true labels unchanged; 1 is a poor network. The output is
-always fine ids, so the remap of mapping.semantics.taxonomy is the code path used.
+These per-image errors are independent between frames, so a reconstruction averages them
+away. The error models of mapping.semantics.seg_errors add what real networks do
+systematically (world-anchored: biased borders, displaced or lost curbs, crossing
+fragmentation and paint confusion, worn paint at every range) and per frame (night and
+shadow, temporal flicker); each has its own switch and severity, all off by default.
+
+strength = 0 with every model off returns the true labels unchanged; 1 is a poor network.
+The output is always fine ids, so the remap of mapping.semantics.taxonomy is the code path used.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import cv2
 import numpy as np
 
-from mapping.semantics.taxonomy import FINE_TO_ROAD_LUT, MOVABLE_IDS, fine_id
 from mapping.conventions import RoadClass
+from mapping.semantics import seg_errors as E
+from mapping.semantics.taxonomy import FINE_TO_ROAD_LUT, MOVABLE_IDS, fine_id
 
 
 @dataclass(frozen=True)
@@ -43,6 +51,10 @@ class SegmentRequest:
     depth: np.ndarray | None = None  # (H, W) float32 metres, 0 = sky
     night: bool = False
     image_path: str | None = None  # the image's path relative to its dataset root (label_dir, caches)
+    # where the camera really was (synthetic data): the world-anchored error models of seg_errors need them
+    intrinsics: np.ndarray | None = None  # (3, 3) K in pixels of this image
+    cam_to_world: np.ndarray | None = None  # (4, 4) true camera pose (OpenCV frame) in the location's world frame
+    location: str = ""  # the world frame's name: seeds the world-anchored noise (one field per location)
 
 
 class Segmenter(Protocol):
@@ -77,6 +89,13 @@ class SegmenterConfig:
     edge_confusion: float = 0.3  # chance per edge pixel at strength 1 to take a neighbour's label
     false_blobs: float = 3.0  # expected false blobs per image at strength 1
     object_dilation_px: float = 4.0  # extra object dilation at strength 1, per 400 px width
+    # error models of mapping.semantics.seg_errors, each off unless enabled (presets: conf/segmenter/synthetic_*)
+    bias: E.BiasConfig = field(default_factory=E.BiasConfig)
+    curb: E.CurbConfig = field(default_factory=E.CurbConfig)
+    paint_confusion: E.PaintConfusionConfig = field(default_factory=E.PaintConfusionConfig)
+    worn_paint: E.WornPaintConfig = field(default_factory=E.WornPaintConfig)
+    low_light: E.LowLightConfig = field(default_factory=E.LowLightConfig)
+    flicker: E.FlickerConfig = field(default_factory=E.FlickerConfig)
     # mask2former
     model: str = ""  # Hugging Face model id or local folder of a Vistas v2 Mask2Former
     revision: str = ""  # model revision (hub ids only); '' = the default branch
@@ -102,6 +121,22 @@ class SegmenterConfig:
         for name in ("marking_fade_range_m", "night_factor"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"segmenter.{name}: must be > 0, got {getattr(self, name)}")
+        for name, cls in E.MODEL_CONFIGS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise TypeError(f"segmenter.{name}: must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+
+    def enabled_models(self) -> tuple[str, ...]:
+        """Names of the seg_errors models switched on, in the order they apply."""
+        return tuple(n for n in E.WORLD_MODELS + E.IMAGE_MODELS if getattr(self, n).enabled)
+
+    def cache_dict(self) -> dict:
+        """The config as it keys caches: a model switched off is left out (its other fields change nothing),
+        so caches made before the models existed stay valid."""
+        out = dataclasses.asdict(self)
+        for name in E.MODEL_CONFIGS:
+            if not out[name]["enabled"]:
+                del out[name]
+        return out
 
 
 _ROAD = fine_id("construction--flat--road")
@@ -109,14 +144,6 @@ _THIN = np.isin(FINE_TO_ROAD_LUT, [RoadClass.LANE_MARKING, RoadClass.CROSSWALK])
 _GROUND = np.isin(FINE_TO_ROAD_LUT, [RoadClass.LANE_MARKING, RoadClass.CROSSWALK, RoadClass.ROAD, RoadClass.OUTSIDE])
 _BLOB_IDS = (fine_id("marking--continuous--solid"), fine_id("construction--flat--sidewalk"), _ROAD,
              fine_id("nature--terrain"), fine_id("marking--discrete--crosswalk-zebra"))  # fmt: skip
-
-
-def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], scale_px: float) -> np.ndarray:
-    """Zero-mean, unit-std noise with spatial correlation ~scale_px."""
-    h, w = shape
-    small = rng.standard_normal((max(2, int(h / scale_px) + 2), max(2, int(w / scale_px) + 2))).astype(np.float32)
-    field = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-    return field / max(float(field.std()), 1e-6)
 
 
 class SyntheticSegmenter:
@@ -134,16 +161,44 @@ class SyntheticSegmenter:
         if label.dtype != np.uint8 or label.ndim != 2:
             raise ValueError(f"true_label of {request.key!r} must be (H, W) uint8, got {label.shape} {label.dtype}")
         s = self.cfg.strength
-        if s == 0.0:
+        models = self.cfg.enabled_models()
+        if s == 0.0 and not models:
             return label.copy()
-        rng = np.random.default_rng([self.cfg.seed, zlib.crc32(request.key.encode())])
-        h, w = label.shape
-        px = w / 400.0  # corruption sizes are defined at 400 px width
-        out = self._fade_thin(label, request, rng, s)
-        out = self._dilate_objects(out, s, px)
-        out = self._jitter(out, rng, s, px)
-        out = self._confuse_edges(out, rng, s)
-        return self._false_blobs(out, rng, s, px)
+        label = self._systematic(label, request, models)
+        if s > 0.0:
+            rng = np.random.default_rng([self.cfg.seed, zlib.crc32(request.key.encode())])
+            px = label.shape[1] / 400.0  # corruption sizes are defined at 400 px width
+            label = self._fade_thin(label, request, rng, s)
+            label = self._dilate_objects(label, s, px)
+            label = self._jitter(label, rng, s, px)
+            label = self._confuse_edges(label, rng, s)
+            label = self._false_blobs(label, rng, s, px)
+        if "flicker" in models:
+            label = E.apply_flicker(label, self.cfg.flicker, E.image_rng(self.cfg.seed, request.key, "flicker"))
+        return label.copy() if label is request.true_label else label
+
+    def _systematic(self, label: np.ndarray, request: SegmentRequest, models: tuple[str, ...]) -> np.ndarray:
+        """The world-anchored models, then low light (before the per-image errors: what the network perceives)."""
+        c = self.cfg
+        world = [m for m in models if m in E.WORLD_MODELS]
+        if world:
+            missing = [n for n in ("depth", "intrinsics", "cam_to_world") if getattr(request, n) is None]
+            if missing:
+                raise ValueError(f"image {request.key!r}: segmenter models {world} are anchored in the world and need "
+                                 f"the request's {', '.join(missing)} (synthetic data)")
+            geom = E.ground_points(request.depth, request.intrinsics, request.cam_to_world)
+            seed = lambda m: E.world_seed(c.seed, request.location, m)  # noqa: E731
+            if "bias" in world:
+                label = E.apply_bias(label, geom, c.bias)
+            if "curb" in world:
+                label = E.apply_curb(label, geom, c.curb, seed("curb"))
+            if "paint_confusion" in world:
+                label = E.apply_paint_confusion(label, geom, c.paint_confusion, seed("paint_confusion"))
+            if "worn_paint" in world:
+                label = E.apply_worn_paint(label, geom, c.worn_paint, seed("worn_paint"))
+        if "low_light" in models:
+            label = E.apply_low_light(label, request.rgb, c.low_light, E.image_rng(c.seed, request.key, "low_light"))
+        return label
 
     def _fade_thin(self, label, request, rng, s):
         c = self.cfg
@@ -154,7 +209,7 @@ class SyntheticSegmenter:
         fade = np.clip((depth - c.marking_fade_start_m) / c.marking_fade_range_m, 0.0, 1.0)
         p_miss = np.clip(s * fade * (c.night_factor if request.night else 1.0), 0.0, 1.0)
         # coherent patches: paint is lost in pieces, not as salt-and-pepper
-        u = 0.5 * (1.0 + np.tanh(_smooth_noise(rng, label.shape, 6.0 * label.shape[1] / 400.0)))
+        u = 0.5 * (1.0 + np.tanh(E.smooth_noise(rng, label.shape, 6.0 * label.shape[1] / 400.0)))
         out = label.copy()
         out[thin & (u < p_miss)] = _ROAD
         return out
@@ -180,8 +235,8 @@ class SyntheticSegmenter:
             return label
         h, w = label.shape
         scale = 20.0 * px
-        dx = _smooth_noise(rng, (h, w), scale) * amp
-        dy = _smooth_noise(rng, (h, w), scale) * amp
+        dx = E.smooth_noise(rng, (h, w), scale) * amp
+        dy = E.smooth_noise(rng, (h, w), scale) * amp
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         return cv2.remap(label, gx + dx, gy + dy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
 

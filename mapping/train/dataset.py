@@ -75,6 +75,7 @@ class Keyframe:
     depths: dict[str, str]  # camera -> rendered depth image; {} when none
     night: bool = False
     lidar_to_ego: np.ndarray | None = None  # (4, 4) when Sample.lidar holds sensor-frame points (nuScenes)
+    ego_to_world_true: np.ndarray | None = None  # (4, 4) true pose (synthetic): world-anchored segmenter errors
 
 
 def keyframes(store: WorldStore, split: str | None) -> tuple[Keyframe, ...]:
@@ -86,7 +87,7 @@ def keyframes(store: WorldStore, split: str | None) -> tuple[Keyframe, ...]:
     out = []
     for s in store.samples(split):
         f, night = frames[s.token]
-        out.append(Keyframe(s, dict(f.labels), dict(f.depths), night, f.lidar_to_ego))
+        out.append(Keyframe(s, dict(f.labels), dict(f.depths), night, f.lidar_to_ego, f.ego_to_world_true))
     return tuple(out)
 
 
@@ -244,7 +245,11 @@ class MapDataset(Dataset):
         if self.cfg.pv_labels == "segmenter":
             depth = read_depth(self.root / kf.depths[cam]) if cam in kf.depths else None
             key = segment_key(kf.sample.token, cam)
-            request = SegmentRequest(rgb=rgb, key=key, true_label=fine, depth=depth, night=kf.night)
+            camera = next(c for c in kf.sample.cameras if c.name == cam)
+            ego = kf.ego_to_world_true if kf.ego_to_world_true is not None else kf.sample.ego_to_world
+            request = SegmentRequest(rgb=rgb, key=key, true_label=fine, depth=depth, night=kf.night,
+                                     intrinsics=camera.intrinsics, cam_to_world=ego @ camera.cam_to_ego,
+                                     location=kf.sample.location)
             fine = self.segmenter.segment(request)
         return remap_to_road(fine)
 
