@@ -9,11 +9,18 @@ Validation happens once, when the root ``WorldConfig`` is built (``to_dataclass`
 direct construction): a ``ValueError`` names the dotted field, e.g.
 ``world.roads.lane_width: must be in (2, 5) m, got [9, 9.5]``. Sub-configs built on
 their own are only normalised (lists from OmegaConf become tuples).
+
+Two field markers (metadata) serve the world cache (mapping.data.simulate):
+``records_only`` fields change only the records (recorded poses, the GT map), never a
+rendered pixel or LiDAR return, so a world differing from a simulated one only there
+reuses its sensor files; ``keyed_when_set`` fields (added after worlds existed) enter
+the world's hash only when they differ from their default, so existing worlds keep
+their folders.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any
 
 from mapping.configs import register_group
@@ -27,6 +34,12 @@ def _p(default: Any, lo: float, hi: float, unit: str = "", closed: bool = True, 
 
 def _r(default: tuple, lo: float, hi: float, unit: str = "", closed: bool = True) -> Any:
     return _p(default, lo, hi, unit, closed, kind="range")
+
+
+def _records_only(f: Any, keyed_when_set: bool = False) -> Any:
+    """Mark a field (see the module docstring)."""
+    f.metadata = {**f.metadata, "records_only": True, "keyed_when_set": keyed_when_set}  # type: ignore[misc]
+    return f
 
 
 class _Normalised:
@@ -182,8 +195,10 @@ class TripsConfig(_Normalised):
     sweeps_per_keyframe: int = _p(1, 0, 50)  # intermediate frames between two keyframes
     times_of_day: tuple[str, ...] = ("day", "night", "dusk")  # trip k gets entry k % len
     lighting: LightingPresets = field(default_factory=LightingPresets)
-    alignment_translation_std: float = _p(0.2, 0.0, 50.0, "m")  # per trip and axis, recorded vs true
-    alignment_yaw_std: float = _p(0.3, 0.0, 45.0, "deg")
+    # recorded vs true pose, per trip (named levels: conf/pose_error/*.yaml)
+    alignment_translation_std: float = _records_only(_p(0.2, 0.0, 50.0, "m"))  # per horizontal axis
+    alignment_yaw_std: float = _records_only(_p(0.3, 0.0, 45.0, "deg"))
+    alignment_z_std: float = _records_only(_p(0.0, 0.0, 10.0, "m"), keyed_when_set=True)  # height offset
     lateral_wander: float = _p(0.15, 0.0, 1.0, "m")  # slow drift of the ego around its lane centre
     border_margin: float = _p(20.0, 0.0, 1000.0, "m")  # trips keep this far inside the mapped area
 
@@ -229,6 +244,19 @@ class RigConfig(_Normalised):
 
 
 @dataclass(frozen=True)
+class AnnotationConfig(_Normalised):
+    """How the GT map is drawn (mapping.data.synthetic.annotation). Off: exactly the painted extent and the
+    carriageway's edge. On: conventions of human-annotated HD maps, which differ from the paint."""
+
+    enabled: bool = False
+    boundary_offset_m: float = _p(0.25, -2.0, 5.0, "m")  # boundary drawn this far outside the road's edge (the curb line)
+    divider_extension_m: tuple[float, float] = _r((0.5, 2.5), 0.0, 20.0, "m")  # dividers run on past their paint
+    crossing_margin_m: tuple[float, float] = _r((0.2, 1.0), 0.0, 5.0, "m")  # crossing box beyond its stripes, along the road
+    vertex_spacing_m: float = _p(3.0, 0.1, 100.0, "m")  # the annotator's clicks: vertices this far apart, straight between
+    vertex_noise_m: float = _p(0.1, 0.0, 2.0, "m")  # std of each click's error
+
+
+@dataclass(frozen=True)
 class WorldConfig(_Normalised):
     name: str = "default"
     seed: int = 0
@@ -241,10 +269,25 @@ class WorldConfig(_Normalised):
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     trips: TripsConfig = field(default_factory=TripsConfig)
     rig: RigConfig = field(default_factory=RigConfig)
+    annotation: AnnotationConfig = _records_only(field(default_factory=AnnotationConfig), keyed_when_set=True)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         validate(self)
+
+
+def marked_paths(cls: type, marker: str, prefix: str = "") -> tuple[str, ...]:
+    """Dotted paths (below the root) of the fields of a config class carrying `marker` in their metadata."""
+    out = []
+    for f in fields(cls):
+        path = f"{prefix}{f.name}"
+        if f.metadata.get(marker):
+            out.append(path)
+        elif is_dataclass(f.type if isinstance(f.type, type) else None):
+            out.extend(marked_paths(f.type, marker, path + "."))
+        elif f.default_factory is not MISSING and is_dataclass(f.default_factory):  # type: ignore[misc]
+            out.extend(marked_paths(f.default_factory, marker, path + "."))  # type: ignore[arg-type]
+    return tuple(out)
 
 
 def _fmt(v: Any) -> str:

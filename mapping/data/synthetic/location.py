@@ -14,6 +14,7 @@ import numpy as np
 
 from engine.sim.scene import GroundSurface, TriangleMeshes
 from mapping.data.records import Location, VectorMap
+from mapping.data.synthetic.annotation import annotated_map
 from mapping.data.synthetic.config import WorldConfig
 from mapping.data.synthetic.ground import build_ground
 from mapping.data.synthetic.gt import clip_polyline, world_map
@@ -22,7 +23,7 @@ from mapping.data.synthetic.objects import build_static_objects
 from mapping.data.synthetic.roads import RoadNetwork, build_network
 from mapping.data.synthetic.roadside import Roadside, layout_roadside
 
-_STREAMS = {"roads": 0, "markings": 1, "roadside": 2, "ground": 3, "objects": 4}
+_STREAMS = {"roads": 0, "markings": 1, "roadside": 2, "ground": 3, "objects": 4, "annotation": 5}
 
 
 def stream(cfg: WorldConfig, index: int, name: str | int) -> np.random.Generator:
@@ -41,7 +42,8 @@ class LocationScene:
     area: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax of the mapped area, world metres
     ground: GroundSurface
     objects: TriangleMeshes  # static: buildings, poles, street lights, trees (world frame)
-    map_world: VectorMap  # exact GT: dividers, ped_crossings (closed, CCW), boundaries; clipped to the area
+    map_world: VectorMap  # GT (exact, or as annotated: world.annotation): dividers, ped_crossings (closed, CCW),
+    # boundaries; clipped to the area
     centerlines: tuple[np.ndarray, ...]  # (N, 2) lane centres in the driving direction, incl. junction connectors
     network: RoadNetwork
     markings: Markings
@@ -66,7 +68,11 @@ def build_location(cfg: WorldConfig, index: int) -> LocationScene:
     side = layout_roadside(cfg, net, marks, stream(cfg, index, "roadside"))
     ground = build_ground(cfg, net, marks, side, stream(cfg, index, "ground"))
     objects = build_static_objects(side, ground, stream(cfg, index, "objects"))
-    gt = world_map(marks.dividers, marks.crosswalks, net.surface, net.area)
+    if cfg.annotation.enabled:
+        gt = annotated_map(marks.dividers, marks.crosswalks, net.surface, net.area, cfg.annotation,
+                           stream(cfg, index, "annotation"))
+    else:
+        gt = world_map(marks.dividers, marks.crosswalks, net.surface, net.area)
     box = net.area_box()
     centres = tuple(p for lane in net.lanes for p in clip_polyline(lane.curve.points, box))
     split = "val" if index >= cfg.locations.count - cfg.locations.val_count else "train"

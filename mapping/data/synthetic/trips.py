@@ -9,7 +9,9 @@ ground_height_at, pitch / roll from the ground under the wheels).
 
 Recorded poses carry the trip's alignment error, a rigid 2D transform about the
 trip's mean position: ego_to_world = alignment @ ego_to_world_true, with per-axis
-translation ~ N(0, alignment_translation_std^2) and yaw ~ N(0, alignment_yaw_std^2).
+translation ~ N(0, alignment_translation_std^2) and yaw ~ N(0, alignment_yaw_std^2), plus a
+height offset ~ N(0, alignment_z_std^2) drawn from its own stream (ALIGN_Z_STREAM), so that
+setting it changes no other draw of the trip.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from mapping.data.synthetic.traffic import (
 LEAD_ROOM = 45.0  # m of route planned beyond the trip's end, for a lead vehicle
 TRIP_STREAM = 100  # trip k draws from stream(cfg, location, TRIP_STREAM + k)
 PERMUTATION_STREAM = 99  # which (road, direction) each trip starts on
+ALIGN_Z_STREAM = 10_000  # trip k's height offset draws from stream(cfg, location, ALIGN_Z_STREAM + k)
 
 
 @dataclass(frozen=True)
@@ -170,6 +173,7 @@ def plan_trip(cfg: WorldConfig, location: LocationScene, k: int) -> TripPlan:
     yaw = np.arctan2(d[:, 1], d[:, 0])
     true = ground_poses(location.ground, xy, yaw, EGO_WHEELBASE, 0.0, EGO_TRACK)
     alignment = draw_alignment(tc, xy.mean(axis=0), rng)
+    alignment[2, 3] = stream(cfg, location.index, ALIGN_Z_STREAM + k).normal(0.0, tc.alignment_z_std)
     time_of_day = tc.times_of_day[k % len(tc.times_of_day)]
     lighting = make_lighting(getattr(tc.lighting, time_of_day), rng)
     lane_idx = np.searchsorted(starts, s, side="right") - 1
