@@ -79,6 +79,13 @@ class ReconConfig:
     group_distance: float = 20.0
     max_trips: int = 50
     splits: tuple[str, ...] = ("train", "val")  # which splits a run reconstructs
+    # multi-trip pose correction (engine.recon.pose): a rigid (x, y, yaw, z) correction per trip, trip 0 fixed,
+    # optimised with the surfels from pose_start of the steps on; rates per Adam step decay log-linearly to a tenth
+    pose_correction: bool = False
+    pose_lr_xy: float = 4e-3  # metres
+    pose_lr_yaw: float = 2e-4  # radians
+    pose_lr_z: float = 2e-3  # metres
+    pose_start: float = 0.25  # fraction of all steps before the corrections move
 
     def __post_init__(self) -> None:
         for f in fields(self):  # OmegaConf hands lists for tuple fields
@@ -93,7 +100,7 @@ class ReconConfig:
         nonneg = ("cull_behind", "depth_min", "open_px", "rgb_weight", "semantic_weight", "smooth_weight",
                   "lidar_weight", "lr_class", "lr_rgb", "lr_opacity", "lr_scale", "lr_rotation", "lr_z_init",
                   "lr_z_final", "lr_exposure", "movable_dilation_px", "rear_mask_fraction", "bev_alpha_threshold",
-                  "loss_min_alpha")
+                  "loss_min_alpha", "pose_lr_xy", "pose_lr_yaw", "pose_lr_z")
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"recon.{name}: must be >= 0, got {getattr(self, name)}")
@@ -116,6 +123,10 @@ class ReconConfig:
             raise ValueError(f"recon.crop_top: must be in [0, 1), got {self.crop_top}")
         if not self.bev_alpha_threshold < 1.0:
             raise ValueError(f"recon.bev_alpha_threshold: must be < 1, got {self.bev_alpha_threshold}")
+        if not 0.0 <= self.pose_start < 1.0:
+            raise ValueError(f"recon.pose_start: must be in [0, 1), got {self.pose_start}")
+        if not isinstance(self.pose_correction, bool):
+            raise ValueError(f"recon.pose_correction: must be a bool, got {self.pose_correction!r}")
         for name in ("epochs", "checkpoint_every", "log_every", "max_trips"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -133,6 +144,8 @@ class ReconConfig:
         for k, unset in _KEYED_WHEN_SET.items():
             if out[k] == unset:
                 del out[k]
+        if not self.pose_correction:  # switched off, the pose_* fields change nothing
+            out = {k: v for k, v in out.items() if not k.startswith("pose_")}
         return out
 
     def render_dict(self) -> dict:

@@ -67,7 +67,9 @@ def z_smoothness(z: torch.Tensor, neighbours: torch.Tensor, idx: torch.Tensor,
 
 
 def z_lidar(z: torch.Tensor, target: torch.Tensor, has_target: torch.Tensor, idx: torch.Tensor,
-            valid: torch.Tensor | None = None) -> torch.Tensor:
-    """sum over surfels idx (where valid) with a LiDAR target of (z - target)^2."""
-    d = (z[idx] - target[idx]).square() * has_target[idx]
+            valid: torch.Tensor | None = None, offset: torch.Tensor | None = None) -> torch.Tensor:
+    """sum over surfels idx (where valid) with a LiDAR target of (z - offset - target)^2 (offset: a scalar
+    tensor, the height correction of the targets' trip; None = 0)."""
+    zi = z[idx] if offset is None else z[idx] - offset
+    d = (zi - target[idx]).square() * has_target[idx]
     return (d if valid is None else d * valid).sum()

@@ -15,6 +15,9 @@ Epochs visit every view once in an order drawn from (seed, epoch), so a run is a
 function of its inputs and config: on CPU it is bitwise deterministic, and a run resumed
 from a checkpoint (written atomically every checkpoint_every steps) equals one that was
 never interrupted.
+
+With recon.pose_correction and a TripLayout of two or more trips, a per-trip rigid
+correction (engine.recon.pose) is optimised jointly; off, none of its code runs.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from engine.recon import losses as L
 from engine.recon.config import ReconConfig
 from engine.recon.field import SurfelGrid, build_surfel_grid
 from engine.recon.model import Exposure, SurfelModel, camera_extent
+from engine.recon.pose import TripLayout, TripPoses
 from engine.recon.views import ReconViews, box_capacity, cull_view, cull_view_static, lidar_targets
 
 LOSS_NAMES = ("total", "rgb", "semantic", "smooth", "lidar")
@@ -44,9 +48,11 @@ class Reconstruction:
 
     def __init__(self, model: SurfelModel, views: ReconViews, cfg: ReconConfig,
                  lidar_z: np.ndarray | None = None, lidar_has: np.ndarray | None = None,
-                 static_cull: bool | None = None):
+                 static_cull: bool | None = None, trips: TripLayout | None = None):
         """static_cull: cull into a fixed-size, padded index list (no host sync per step, so the host
-        can queue steps ahead of the GPU); default on CUDA. The renders are the same either way."""
+        can queue steps ahead of the GPU); default on CUDA. The renders are the same either way.
+        trips: the views' (and LiDAR targets') trips; with cfg.pose_correction and >= 2 trips the per-trip
+        corrections are optimised, and lidar_z / lidar_has are then (T, N), one row per trip."""
         if not isinstance(cfg, ReconConfig):
             raise TypeError(f"cfg must be a ReconConfig, got {type(cfg).__name__}")
         dev = model.z.device
@@ -57,8 +63,14 @@ class Reconstruction:
         n = model.num_surfels
         if (lidar_z is None) != (lidar_has is None):
             raise ValueError("lidar_z and lidar_has come together")
-        if lidar_z is not None and (np.shape(lidar_z) != (n,) or np.shape(lidar_has) != (n,)):
-            raise ValueError(f"lidar_z / lidar_has must be ({n},), got {np.shape(lidar_z)} / {np.shape(lidar_has)}")
+        self.poses = None
+        if cfg.pose_correction and trips is not None and trips.num_trips >= 2:
+            if len(trips.view_trip) != views.num_views:
+                raise ValueError(f"trips.view_trip has {len(trips.view_trip)} entries for {views.num_views} views")
+            self.poses, self.view_trip = TripPoses(trips.pivots, device=dev), tuple(int(t) for t in trips.view_trip)
+        shape = (n,) if self.poses is None else (self.poses.num_trips, n)
+        if lidar_z is not None and (np.shape(lidar_z) != shape or np.shape(lidar_has) != shape):
+            raise ValueError(f"lidar_z / lidar_has must be {shape}, got {np.shape(lidar_z)} / {np.shape(lidar_has)}")
         self.use_lidar = cfg.lidar_weight > 0 and lidar_z is not None and bool(np.any(lidar_has))
         if self.use_lidar:
             self.lidar_z = torch.as_tensor(lidar_z, dtype=torch.float32, device=dev)
@@ -76,6 +88,8 @@ class Reconstruction:
                   ("opacity", m.opacity_logits, cfg.lr_opacity), ("scale", m.log_scales, cfg.lr_scale),
                   ("rotation", m.quats, cfg.lr_rotation), ("z", m.z, self.z_lr(0)),
                   ("exposure_a", self.exposure.a, cfg.lr_exposure), ("exposure_b", self.exposure.b, cfg.lr_exposure)]
+        if self.poses is not None:  # rates set per step (pose_lrs): zero until pose_start
+            groups += [("pose_xy", self.poses.xy, 0.0), ("pose_yaw", self.poses.yaw, 0.0), ("pose_z", self.poses.z, 0.0)]
         # fused: one elementwise kernel per group (CPU and CUDA), several times faster than the per-tensor loop
         self.optimizer = torch.optim.Adam([{"params": [p], "lr": lr, "name": name} for name, p, lr in groups],
                                           eps=cfg.adam_eps, fused=True)
@@ -86,6 +100,15 @@ class Reconstruction:
             return 0.0
         t = min(max(step / max(self.total_steps, 1), 0.0), 1.0)
         return self.extent * math.exp((1 - t) * math.log(c.lr_z_init) + t * math.log(c.lr_z_final))
+
+    def pose_lrs(self, step: int) -> dict[str, float]:
+        """Adam rates of the pose groups at a step: 0 before pose_start, then decaying log-linearly to a tenth."""
+        c = self.cfg
+        start = c.pose_start * self.total_steps
+        if step < start:
+            return {"pose_xy": 0.0, "pose_yaw": 0.0, "pose_z": 0.0}
+        decay = 0.1 ** min((step - start) / max(self.total_steps - start, 1.0), 1.0)
+        return {"pose_xy": c.pose_lr_xy * decay, "pose_yaw": c.pose_lr_yaw * decay, "pose_z": c.pose_lr_z * decay}
 
     def order(self, epoch: int) -> list[int]:
         """The views of an epoch in the order it visits them (a function of seed and epoch only)."""
@@ -101,7 +124,10 @@ class Reconstruction:
             idx, valid = cull_view(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width), None
         else:
             idx, valid = cull_view_static(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width, self.cull_capacity)
-        out = render_surfels(*m.render_inputs(idx, valid), v.camera(i, c.near, c.far))
+        means, quats, scales, opacities, feats = m.render_inputs(idx, valid)
+        if self.poses is not None:
+            means, quats = self.poses.to_trip(self.view_trip[i], means, quats)
+        out = render_surfels(means, quats, scales, opacities, feats, v.camera(i, c.near, c.far))
         feat, depth, alpha = out.features[0], out.depth[0], out.alpha[0]
         seg = v.segs[i].long()
         mask = L.loss_mask(depth, seg, c.depth_min, c.depth_max, c.open_px) * (alpha.detach() > c.loss_min_alpha)
@@ -111,15 +137,24 @@ class Reconstruction:
         rgb = L.masked_l1(self.exposure(v.exposure[i], feat[..., :3]), image, mask)
         sem = L.semantic_nll(feat[..., 3:], seg, mask)
         smooth = L.z_smoothness(m.z, m.neighbours, idx, valid)
-        lidar = L.z_lidar(m.z, self.lidar_z, self.lidar_has, idx, valid) if self.use_lidar else smooth.new_zeros(())
+        if not self.use_lidar:
+            lidar = smooth.new_zeros(())
+        elif self.poses is None:
+            lidar = L.z_lidar(m.z, self.lidar_z, self.lidar_has, idx, valid)
+        else:  # the trip's own returns, in its recorded frame: compare z - dz_k
+            k = self.view_trip[i]
+            lidar = L.z_lidar(m.z, self.lidar_z[k], self.lidar_has[k], idx, valid, offset=self.poses.delta(k)[2])
         total = c.rgb_weight * rgb + c.semantic_weight * sem + c.smooth_weight * smooth + c.lidar_weight * lidar
         return total, torch.stack([total, rgb, sem, smooth, lidar]).detach()
 
     def step(self, i: int) -> torch.Tensor:
         """One Adam step on view i; returns the (5,) detached losses (with static culling: no host sync)."""
+        pose_lrs = self.pose_lrs(self.step_index) if self.poses is not None else {}
         for g in self.optimizer.param_groups:
             if g["name"] == "z":
                 g["lr"] = self.z_lr(self.step_index)
+            elif g["name"] in pose_lrs:
+                g["lr"] = pose_lrs[g["name"]]
         total, parts = self.view_losses(i)
         total.backward()
         self.optimizer.step()
@@ -129,9 +164,12 @@ class Reconstruction:
         return parts
 
     def state_dict(self) -> dict:
-        return {"step": self.step_index, "model": self.model.state_dict(), "exposure": self.exposure.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "ema": self.ema, "config": self.cfg.optimisation_dict(),
-                "num_surfels": self.model.num_surfels, "num_views": self.views.num_views}
+        out = {"step": self.step_index, "model": self.model.state_dict(), "exposure": self.exposure.state_dict(),
+               "optimizer": self.optimizer.state_dict(), "ema": self.ema, "config": self.cfg.optimisation_dict(),
+               "num_surfels": self.model.num_surfels, "num_views": self.views.num_views}
+        if self.poses is not None:
+            out["poses"] = self.poses.state_dict()
+        return out
 
     def load_state_dict(self, state: dict, where: str = "checkpoint") -> None:
         for key, mine in (("config", self.cfg.optimisation_dict()), ("num_surfels", self.model.num_surfels),
@@ -139,8 +177,13 @@ class Reconstruction:
             if state.get(key) != mine:
                 raise ValueError(f"{where}: {key} does not match this reconstruction (stored {state.get(key)!r}, "
                                  f"expected {mine!r})")
+        if ("poses" in state) != (self.poses is not None):
+            raise ValueError(f"{where}: pose corrections {'stored' if 'poses' in state else 'missing'}, this "
+                             f"reconstruction has {'some' if self.poses is not None else 'none'}")
         self.model.load_state_dict(state["model"])
         self.exposure.load_state_dict(state["exposure"])
+        if self.poses is not None:
+            self.poses.load_state_dict(state["poses"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.ema = state["ema"].to(self.model.z.device)
         self.step_index = int(state["step"])
@@ -148,11 +191,13 @@ class Reconstruction:
 
 def make_reconstruction(ego_to_world: np.ndarray, views: ReconViews, cfg: ReconConfig,
                         lidar_points: np.ndarray | None = None, num_classes: int = 6,
-                        grid: SurfelGrid | None = None, static_cull: bool | None = None) -> Reconstruction:
+                        grid: SurfelGrid | None = None, static_cull: bool | None = None,
+                        trips: TripLayout | None = None) -> Reconstruction:
     """Meshgrid along the poses (P, 4, 4) of every trip, model on the views' device, LiDAR targets.
 
     lidar_points: (Q, 3) world-frame road returns, or None (no LiDAR term). grid: the
-    meshgrid when already built from these poses with cfg.spacing / cfg.radius.
+    meshgrid when already built from these poses with cfg.spacing / cfg.radius. trips: the
+    views' trips (and trips.lidar_trip the points'), for recon.pose_correction.
     """
     grid = build_surfel_grid(ego_to_world, cfg.spacing, cfg.radius) if grid is None else grid
     if not np.isclose(grid.spacing, cfg.spacing):
@@ -160,9 +205,16 @@ def make_reconstruction(ego_to_world: np.ndarray, views: ReconViews, cfg: ReconC
     model = SurfelModel(grid, num_classes, opacity_init=cfg.opacity_init, scale_init=cfg.scale_init,
                         device=views.device)
     if lidar_points is None or cfg.lidar_weight == 0:
-        return Reconstruction(model, views, cfg, static_cull=static_cull)
-    z, has = lidar_targets(grid.means[:, :2], lidar_points, cfg.lidar_max_distance)
-    return Reconstruction(model, views, cfg, z, has, static_cull=static_cull)
+        return Reconstruction(model, views, cfg, static_cull=static_cull, trips=trips)
+    if cfg.pose_correction and trips is not None and trips.num_trips >= 2:  # one target row per trip
+        if trips.lidar_trip is None or len(trips.lidar_trip) != len(lidar_points):
+            raise ValueError("trips.lidar_trip must give the trip of every LiDAR point for recon.pose_correction")
+        rows = [lidar_targets(grid.means[:, :2], lidar_points[trips.lidar_trip == k], cfg.lidar_max_distance)
+                for k in range(trips.num_trips)]
+        z, has = np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+    else:
+        z, has = lidar_targets(grid.means[:, :2], lidar_points, cfg.lidar_max_distance)
+    return Reconstruction(model, views, cfg, z, has, static_cull=static_cull, trips=trips)
 
 
 def save_checkpoint(path: str | os.PathLike, recon: Reconstruction) -> None:

@@ -9,6 +9,11 @@ surfel field (engine.recon) and renders every keyframe's BEV at its recorded pla
 recon.group_distance, capped at recon.max_trips; all use their recorded poses in the
 location's world frame, so multi-trip misalignment stays in the data.
 
+With recon.pose_correction a multi-trip group optimises a rigid correction per trip
+(engine.recon.pose) and renders every keyframe at its corrected pose; field.json keeps the
+corrections (re-renders use them) and, where the data has true poses, each trip's
+misalignment to trip 0 before and after (stats.pose_residual).
+
 With true_poses (synthetic worlds) the true poses replace the recorded ones everywhere,
 in a group folder named <group>-true-poses: a diagnostic of what misalignment costs.
 The reconstruction runs in a local frame (world minus the mean trip position) so float32
@@ -46,6 +51,7 @@ from engine.recon.config import ReconConfig
 from engine.recon.field import build_surfel_grid, group_trips
 from engine.recon.model import SurfelModel
 from engine.recon.optimize import make_reconstruction, optimise
+from engine.recon.pose import TripLayout, correction_matrices
 from engine.recon.views import ReconViews, make_views, resize_view
 from mapping.conventions import BEV, NUM_ROAD_CLASSES, PSEUDO_LABEL_PAD_PX, PSEUDO_LABEL_RESOLUTION, BevGrid
 from mapping.data.io import (
@@ -153,8 +159,47 @@ def load_lidar(store: WorldStore, trips: list[Trip], origin: np.ndarray) -> np.n
     return np.concatenate(pts) if pts else None
 
 
-def bev_pose(ego_to_world: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """(4, 4) planar (xy, yaw) pose at the ego's height, in the local frame."""
+def trip_layout(trips: list[Trip], views: ReconViews, origin: np.ndarray,
+                lidar_counts: list[int]) -> TripLayout:
+    """The views' trips (from their exposure groups: trip * cameras + camera), each trip's mean ego position
+    (local frame) as its pivot, and the trip of each LiDAR point (load_lidar per trip, in trip order)."""
+    trip_of_exposure = np.array([ti for ti, t in enumerate(trips) for _ in t.cameras])
+    pivots = np.stack([t.positions()[:, :2].mean(0) - origin[:2] for t in trips])
+    lidar = np.repeat(np.arange(len(trips)), lidar_counts) if lidar_counts else None
+    return TripLayout(trip_of_exposure[np.asarray(views.exposure)], pivots, lidar)
+
+
+def pose_residual(trips: list[Trip], corrections: np.ndarray | None, origin: np.ndarray) -> dict | None:
+    """Each trip's misalignment to trip 0 at its pivot, before and after the corrections (T, 4, 4) (local frame):
+    {trip: {before: [xy m, yaw deg, z m], after: [...]}}; None without true poses (real data)."""
+    if any(f.ego_to_world_true is None for t in trips for f in t.frames[:1]):
+        return None
+    shift = np.eye(4)
+    shift[:3, 3] = origin
+    errors = [t.frames[0].ego_to_world @ np.linalg.inv(t.frames[0].ego_to_world_true) for t in trips]  # A_k
+    out = {}
+    for k, trip in enumerate(trips):
+        pivot = np.append(trip.positions().mean(0)[:2], 0.0)
+        row = {}
+        for name, corr in (("before", np.eye(4)), ("after", None if corrections is None else corrections[k])):
+            if corr is None:
+                continue
+            c = shift @ corr @ np.linalg.inv(shift)  # world frame
+            e = c @ errors[k] @ np.linalg.inv(errors[0])  # where trip k's world lands against trip 0's
+            moved = e[:3, :3] @ pivot + e[:3, 3] - pivot
+            row[name] = [float(np.linalg.norm(moved[:2])), float(np.degrees(np.arctan2(e[1, 0], e[0, 0]))),
+                         float(moved[2])]
+        out[trip.token] = row
+    return out
+
+
+def bev_pose(ego_to_world: np.ndarray, origin: np.ndarray, correction: np.ndarray | None = None) -> np.ndarray:
+    """(4, 4) planar (xy, yaw) pose at the ego's height, in the local frame; correction: (4, 4) local-frame T_k
+    of the pose's trip (recon.pose_correction), applied first."""
+    if correction is not None:
+        ego_to_world = _local(ego_to_world, origin)
+        ego_to_world = correction @ ego_to_world
+        ego_to_world[:3, 3] += origin
     p = planar_pose(ego_to_world)
     out = np.eye(4)
     out[:2, :2], out[:2, 3], out[2, 3] = p[:2, :2], p[:2, 2], ego_to_world[2, 3]
@@ -266,14 +311,21 @@ def _load_field(path: Path, poses: np.ndarray, cfg: ReconConfig, device: torch.d
     return model
 
 
+def _corrections(field: dict) -> np.ndarray | None:
+    """(T, 4, 4) local-frame corrections stored in field.json, or None."""
+    pc = field.get("pose_corrections")
+    return None if pc is None else correction_matrices(np.asarray(pc["pivots"]), np.asarray(pc["values"]))
+
+
 def _render(out: Path, name: str, settings: dict, model: SurfelModel, trips: list[Trip], origin: np.ndarray,
-            grid: BevGrid, pad_px: int, recon_cfg: ReconConfig) -> dict:
+            grid: BevGrid, pad_px: int, recon_cfg: ReconConfig, corrections: np.ndarray | None = None) -> dict:
     padded, keyframes = grid.padded(pad_px), {}
     t0 = time.perf_counter()
     with torch.no_grad():
-        for trip in trips:
+        for ti, trip in enumerate(trips):
+            corr = None if corrections is None else corrections[ti]
             for f in trip.keyframes:
-                r = render_bev(model, bev_pose(f.ego_to_world, origin), padded, pad_px,
+                r = render_bev(model, bev_pose(f.ego_to_world, origin, corr), padded, pad_px,
                                alpha_threshold=recon_cfg.bev_alpha_threshold, camera_height=recon_cfg.bev_camera_height)
                 r = dataclasses.replace(r, height=r.height + np.float32(origin[2]))
                 _write_bev(out / name / f"{f.token}.npz", r)
@@ -309,7 +361,8 @@ def reconstruct_group(store: WorldStore, group: ReconGroup, recon_cfg: ReconConf
         origin = np.asarray(field["origin"], dtype=np.float64)
         poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
         model = _load_field(out / FIELD_FILE, poses, recon_cfg, device)
-        return _merged(out, field, _render(out, name, settings, model, trips, origin, grid, pad_px, recon_cfg))
+        return _merged(out, field, _render(out, name, settings, model, trips, origin, grid, pad_px, recon_cfg,
+                                           _corrections(field)))
     t0 = time.perf_counter()
     seg_dirs = [segment_trip(store, t, seg_cfg, recon_cfg, data_root) for t in trips]
     t_seg = time.perf_counter() - t0
@@ -318,10 +371,18 @@ def reconstruct_group(store: WorldStore, group: ReconGroup, recon_cfg: ReconConf
         t0 = time.perf_counter()
         views = load_views(store, trips, seg_dirs, origin, device, recon_cfg.image_width, recon_cfg.crop_top)
         poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
-        recon = make_reconstruction(poses, views, recon_cfg, load_lidar(store, trips, origin), NUM_ROAD_CLASSES)
+        layout = None
+        if recon_cfg.pose_correction and len(trips) > 1:  # per-trip LiDAR, to know each point's trip
+            per_trip = [load_lidar(store, [t], origin) for t in trips]
+            lidar = None if any(p is None for p in per_trip) else np.concatenate(per_trip)
+            layout = trip_layout(trips, views, origin, [len(p) for p in per_trip] if lidar is not None else [])
+        else:
+            lidar = load_lidar(store, trips, origin)
+        recon = make_reconstruction(poses, views, recon_cfg, lidar, NUM_ROAD_CLASSES, trips=layout)
         t_load = time.perf_counter() - t0
         stats = optimise(recon, out / "checkpoint.pt", progress=progress, desc=group.name)
-        render = _render(out, name, settings, recon.model, trips, origin, grid, pad_px, recon_cfg)
+        corrections = recon.poses.matrices() if recon.poses is not None else None
+        render = _render(out, name, settings, recon.model, trips, origin, grid, pad_px, recon_cfg, corrections)
     # segment_seconds: this call's segmentation, ~0 where an earlier run cached the trips' segmentations
     stats.update(segment_seconds=t_seg, load_seconds=t_load, peak_memory_mib=mem.peak_mib,
                  num_surfels=recon.model.num_surfels, num_views=views.num_views, device=str(device),
@@ -329,6 +390,11 @@ def reconstruct_group(store: WorldStore, group: ReconGroup, recon_cfg: ReconConf
     field = {"version": RECON_VERSION, "group": group.name, "location": group.location, "trips": list(group.trips),
              "poses": "true" if true_poses else "recorded", "origin": origin.tolist(), "field": FIELD_FILE,
              "stats": stats}
+    if recon.poses is not None:
+        field["pose_corrections"] = {"pivots": recon.poses.pivots.cpu().double().numpy().tolist(),
+                                     "values": recon.poses.values().tolist()}  # (dx, dy, yaw rad, dz) per trip
+    if len(trips) > 1:
+        stats["pose_residual"] = pose_residual(trips, corrections, origin)
     _save_field(out / FIELD_FILE, recon.model)
     atomic_write_json(out / "field.json", field)
     (out / "checkpoint.pt").unlink(missing_ok=True)
