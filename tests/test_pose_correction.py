@@ -31,12 +31,7 @@ CFG = ReconConfig(spacing=0.2, radius=4.0, epochs=4, cull_ahead=25.0, lr_z_init=
 OFF = np.array([0.15, -0.1, np.deg2rad(1.0), 0.05])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # warp's CPU kernels are serial; a second torch thread only contends
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _rot(q: np.ndarray) -> np.ndarray:
