@@ -20,11 +20,17 @@ The step is the one engine.recon.optimize runs (Reconstruction.step).
 `--baseline KEY=VALUE ...` (and/or `--baseline-exact-cull`) measures a second config in the
 same process on the same views and prints the speed-up.
 
+`--trips N` (synthetic scene) splits the views and LiDAR returns into N trips (frame k goes to
+trip k mod N) for the multi-trip pose correction (engine.recon.pose): `--trips 3 --set
+pose_correction=true --baseline pose_correction=false` gives its cost per step.
+
 Usage: PYTHONPATH=. python scripts/bench_recon.py --device cuda --out bench_recon_cuda.json \\
            --baseline near=0.1 --baseline far=60.0 --baseline-exact-cull
        PYTHONPATH=. python scripts/bench_recon.py --device cpu --small
        PYTHONPATH=. python scripts/bench_recon.py --device cpu --world data/worlds/default-24bd57488b55 \\
            --preset conf/recon/cpu.yaml
+       PYTHONPATH=. python scripts/bench_recon.py --device cuda --trips 3 --set pose_correction=true \\
+           --baseline pose_correction=false
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ import torch
 from engine.kernels.surfel_raster import render_surfels
 from engine.recon.config import ReconConfig
 from engine.recon.optimize import Reconstruction, make_reconstruction
+from engine.recon.pose import TripLayout
 from engine.recon.synthetic import synthetic_road
 from engine.recon.views import cull_view
 
@@ -73,13 +80,24 @@ def synthetic_recon(args, device):
     road = synthetic_road(scale["length"], cfg.spacing, cfg.radius, scale["width"], scale["height"],
                           scale["frame_step"], device, seed=0, cull=(cfg.cull_ahead, cfg.cull_behind, cfg.cull_width))
 
+    trips = split_trips(road, args.trips) if args.trips > 1 else None
+
     def build(overrides: dict, static_cull):
         c = dataclasses.replace(cfg, **overrides)
         return make_reconstruction(road.poses, road.views, c, road.lidar_points, grid=road.grid,
-                                   static_cull=static_cull)
+                                   static_cull=static_cull, trips=trips)
 
     return build, {"scene": "synthetic-small" if args.small else "synthetic-reference", **scale,
                    "build_s": time.perf_counter() - t0}
+
+
+def split_trips(road, n: int) -> TripLayout:
+    """Frame k of the synthetic road (all its cameras) as trip k mod n; LiDAR return q as trip q mod n."""
+    cams = road.views.num_views // len(road.poses)
+    view_trip = (np.arange(road.views.num_views) // cams) % n
+    centres = road.views.cam_centres[:, :2]
+    pivots = np.stack([centres[view_trip == k].mean(0) for k in range(n)])
+    return TripLayout(view_trip, pivots, np.arange(len(road.lidar_points)) % n)
 
 
 def world_recon(args, device):
@@ -203,6 +221,8 @@ def main() -> None:
     ap.add_argument("--trip", help="group name (a trip token) of --world; default: the first")
     ap.add_argument("--data-root", default="data", help="where --world's segmentation cache lives")
     ap.add_argument("--set", action="append", default=[], help="ReconConfig override key=value (repeatable)")
+    ap.add_argument("--trips", type=int, default=1, help="synthetic scene: split into this many trips "
+                    "(for pose_correction)")
     ap.add_argument("--baseline", action="append", default=None, metavar="KEY=VALUE",
                     help="also measure, in the same process on the same views, the config with these overrides "
                          "(repeatable; e.g. --baseline near=0.1 --baseline far=60.0 for the first GPU run's planes)")

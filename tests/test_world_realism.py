@@ -125,3 +125,27 @@ def test_bad_annotation_config_names_the_field():
         WorldConfig(annotation=AnnotationConfig(vertex_spacing_m=0.0))
     with pytest.raises(ValueError, match=r"world\.trips\.alignment_z_std"):
         _world("world.trips.alignment_z_std=-1")
+
+
+def test_labels_scored_against_annotated_gt_of_the_same_sensors(tmp_path):
+    from engine.recon.config import ReconConfig
+    from mapping.data.io import DataError
+    from mapping.labels.pipeline import make_pseudolabels
+    from mapping.labels.post import PostConfig
+    from mapping.semantics.segmenters import SegmenterConfig
+    from scripts.score_labels import score
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        rc = to_dataclass(compose("config", overrides=["recon=tiny"]).recon, ReconConfig)
+    base = simulate_world(_world("world=tiny"), tmp_path, device="cpu", progress=False)
+    labels = make_pseudolabels(base, rc, SegmenterConfig(), PostConfig(), tmp_path, progress=False)
+    drawn = simulate_world(_world("world=tiny", "world.annotation.enabled=true"), tmp_path, device="cpu", progress=False)
+    same, other = score(labels.root, base.root), score(labels.root, drawn.root)
+    assert same["ap"]["all"]["full"] == score(labels.root, base.root)["ap"]["all"]["full"]
+    assert other["gt_world"] == str(drawn.root) and other["ap"]["all"]["full"] != same["ap"]["all"]["full"]
+    moved = simulate_world(_world("world=tiny", "+pose_error=strong"), tmp_path, device="cpu", progress=False)
+    with pytest.raises(DataError, match="recorded keyframe poses"):
+        score(labels.root, moved.root)
+    elsewhere = simulate_world(_world("world=tiny", "world.seed=3"), tmp_path / "x", device="cpu", progress=False)
+    with pytest.raises(DataError, match="sensor data"):
+        score(labels.root, elsewhere.root)
