@@ -25,7 +25,9 @@ Hydra run directory (atomically; mapping.labels.pipeline.label_eval), with the f
     keyframes            {token: {split, group, coverage, post_s, post_cpu_s}}
     timings              groups {group: {trips, num_keyframes, segment_s, load_s, optimise_s, optimise_steps,
                          it_per_s, bev_s, bev_per_keyframe_s, post_s, post_cpu_s, total_s, num_surfels,
-                         num_views, peak_memory_mib, device}}, post_per_keyframe_s and
+                         num_views, peak_memory_mib, device, pose_residual (multi-trip groups with true
+                         poses: {trip: {before, after: [xy m, yaw deg, z m]}} against the group's first trip;
+                         after only with recon.pose_correction)}}, post_per_keyframe_s and
                          post_cpu_per_keyframe_s {n, mean, median, p95, min, max}, group_total_s (same),
                          total_s (sum over groups)
     markdown             the AP tables as printed

@@ -158,6 +158,8 @@ def _group_timing(marker: dict) -> dict:
          "post_cpu_s": sum(marker.get("post_cpu_seconds", {}).values()) if "post_cpu_seconds" in marker else None,
          "num_surfels": st.get("num_surfels"), "num_views": st.get("num_views"),
          "peak_memory_mib": st.get("peak_memory_mib"), "device": st.get("device")}
+    if st.get("pose_residual") is not None:  # multi-trip groups of synthetic worlds: misalignment to trip 0
+        t["pose_residual"] = st["pose_residual"]
     t["total_s"] = sum(t[k] or 0.0 for k in ("segment_s", "load_s", "optimise_s", "bev_s", "post_s"))
     return t
 
