@@ -15,6 +15,7 @@ from engine.kernels.surfel_raster import PerspectiveCameras, render_surfels
 from engine.recon.config import ReconConfig
 from engine.recon.optimize import make_reconstruction, optimise
 from engine.recon.pose import TripLayout, TripPoses, correction_matrices
+from engine.recon.pose_register import register_trips
 from engine.recon.views import make_views
 from mapping.configs import register_configs, to_dataclass
 from mapping.data.io import read_json
@@ -119,9 +120,27 @@ def test_recovers_a_known_misalignment():
     assert r.poses is not None and r.lidar_z.shape == (2, r.model.num_surfels)
     optimise(r, progress=False)
     before, after = _misalignment(np.eye(4), a), _misalignment(r.poses.matrices()[1], a)
-    # measured (0.036 m, 0.18 deg, 0.0001 m) from (0.18 m, 1.0 deg, 0.05 m) in 192 steps on the CPU
+    # measured (0.010 m, 0.09 deg, 0.0001 m) from (0.18 m, 1.0 deg, 0.05 m): the registration gives 0.038 m, the
+    # joint optimisation the rest and the yaw in 192 steps on the CPU
     assert after[0] < 0.6 * before[0] and after[1] < 0.4 * before[1] and after[2] < 0.2 * before[2], (before, after)
     np.testing.assert_array_equal(r.poses.values()[0], 0.0)  # the gauge trip never moves
+
+
+def test_registration_finds_a_shift_beyond_the_gradient_basin():
+    off = np.array([-1.2, 0.8, 0.0, 0.0])  # metres: far outside the photometric basin of the 0.2 m field
+    poses, views, lidar, layout, a = _two_trips(off)
+    model = make_reconstruction(poses, views, CFG, lidar).model
+    start = register_trips(model.means().detach(), views, layout, (CFG.cull_ahead, CFG.cull_behind, CFG.cull_width),
+                           (CFG.depth_min, CFG.depth_max))
+    np.testing.assert_array_equal(start[0], 0.0)
+    # measured 0.019 m from 1.44 m (0.2 m raster, sub-cell peak); the road's 2 m dash period makes aliases
+    # 2 m away nearly as good, the shift prior picks the nearest
+    assert _misalignment(correction_matrices(layout.pivots, start)[1], a)[0] < 0.06
+    still = np.zeros_like(off)
+    poses, views, lidar, layout, a = _two_trips(still)
+    start = register_trips(model.means().detach(), views, layout, (CFG.cull_ahead, CFG.cull_behind, CFG.cull_width),
+                           (CFG.depth_min, CFG.depth_max))
+    assert np.abs(start[1, :2]).max() < 0.05 and start[1, 2] == 0.0  # aligned trips stay put
 
 
 def test_switched_off_or_single_trip_changes_nothing():
@@ -164,6 +183,8 @@ def test_config_and_layout_errors():
         ReconConfig(pose_start=1.0)
     with pytest.raises(ValueError, match=r"recon\.pose_lr_yaw"):
         ReconConfig(pose_lr_yaw=-1.0)
+    with pytest.raises(ValueError, match=r"recon\.pose_register_resolution"):
+        ReconConfig(pose_register_resolution=0.0)
     with pytest.raises(ValueError, match="view_trip"):
         TripLayout(np.array([0, 2]), np.zeros((2, 2)))
     poses, views, lidar, layout, _ = _two_trips(OFF)

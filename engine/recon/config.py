@@ -86,6 +86,11 @@ class ReconConfig:
     pose_lr_yaw: float = 2e-4  # radians
     pose_lr_z: float = 2e-3  # metres
     pose_start: float = 0.25  # fraction of all steps before the corrections move
+    # ... started from a registration of the trips' ground class maps (engine.recon.pose_register): metres
+    # either way, degrees either way, at this raster resolution; pose_search_m = 0 starts at the recorded poses
+    pose_search_m: float = 3.0
+    pose_search_deg: float = 2.0
+    pose_register_resolution: float = 0.2
 
     def __post_init__(self) -> None:
         for f in fields(self):  # OmegaConf hands lists for tuple fields
@@ -93,14 +98,15 @@ class ReconConfig:
                 object.__setattr__(self, f.name, tuple(getattr(self, f.name)))
         positive = ("spacing", "radius", "scale_init", "cull_ahead", "cull_width", "near", "far", "depth_max",
                     "reference_width", "bev_camera_height", "bev_resolution", "lidar_max_distance",
-                    "group_distance")
+                    "group_distance", "pose_register_resolution")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"recon.{name}: must be > 0, got {getattr(self, name)}")
         nonneg = ("cull_behind", "depth_min", "open_px", "rgb_weight", "semantic_weight", "smooth_weight",
                   "lidar_weight", "lr_class", "lr_rgb", "lr_opacity", "lr_scale", "lr_rotation", "lr_z_init",
                   "lr_z_final", "lr_exposure", "movable_dilation_px", "rear_mask_fraction", "bev_alpha_threshold",
-                  "loss_min_alpha", "pose_lr_xy", "pose_lr_yaw", "pose_lr_z")
+                  "loss_min_alpha", "pose_lr_xy", "pose_lr_yaw", "pose_lr_z", "pose_search_m",
+                  "pose_search_deg")
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"recon.{name}: must be >= 0, got {getattr(self, name)}")

@@ -36,6 +36,7 @@ from engine.recon.config import ReconConfig
 from engine.recon.field import SurfelGrid, build_surfel_grid
 from engine.recon.model import Exposure, SurfelModel, camera_extent
 from engine.recon.pose import TripLayout, TripPoses
+from engine.recon.pose_register import register_trips
 from engine.recon.views import ReconViews, box_capacity, cull_view, cull_view_static, lidar_targets
 
 LOSS_NAMES = ("total", "rgb", "semantic", "smooth", "lidar")
@@ -68,6 +69,11 @@ class Reconstruction:
             if len(trips.view_trip) != views.num_views:
                 raise ValueError(f"trips.view_trip has {len(trips.view_trip)} entries for {views.num_views} views")
             self.poses, self.view_trip = TripPoses(trips.pivots, device=dev), tuple(int(t) for t in trips.view_trip)
+            if cfg.pose_search_m > 0:
+                start = register_trips(model.means().detach(), views, trips, (cfg.cull_ahead, cfg.cull_behind,
+                                       cfg.cull_width), (cfg.depth_min, cfg.depth_max), cfg.pose_register_resolution,
+                                       cfg.pose_search_m, cfg.pose_search_deg)
+                self.poses.initialise(start)
         shape = (n,) if self.poses is None else (self.poses.num_trips, n)
         if lidar_z is not None and (np.shape(lidar_z) != shape or np.shape(lidar_has) != shape):
             raise ValueError(f"lidar_z / lidar_has must be {shape}, got {np.shape(lidar_z)} / {np.shape(lidar_has)}")

@@ -15,8 +15,10 @@ relative poses are observable. A trip's LiDAR returns live in its recorded frame
 the correction on each trip keeps its own LiDAR z targets and its views compare z - dz_k
 with them (the LiDAR fixes each trip's height relative to the field).
 
-The corrections start after pose_start of the steps (the field has structure by then) and
-use their own Adam groups (metres and radians per step: pose_lr_xy, pose_lr_yaw, pose_lr_z).
+They start from a registration of the trips' ground class maps (engine.recon.pose_register:
+metres of error lie outside the images' gradient basin), move after pose_start of the steps
+(the field has structure by then) and use their own Adam groups (metres and radians per step:
+pose_lr_xy, pose_lr_yaw, pose_lr_z).
 Keyframe BEVs are rendered at the corrected poses. Frames: the reconstruction's local world
 frame (metres, z up), poses 4x4 float64 (numpy) or float32 (torch).
 """
@@ -103,6 +105,16 @@ class TripPoses(nn.Module):
     def matrices(self) -> np.ndarray:
         """(T, 4, 4) float64 T_k (local frame), for corrected keyframe poses: T_k @ ego_to_local."""
         return correction_matrices(self.pivots.detach().cpu().numpy(), self.values())
+
+    def initialise(self, values: np.ndarray) -> None:
+        """Set (T, 4) (dx, dy, yaw, dz) per trip (trip 0's are ignored: the gauge)."""
+        v = torch.as_tensor(np.asarray(values), dtype=torch.float32, device=self.yaw.device)
+        if v.shape != (self.num_trips, 4):
+            raise ValueError(f"values must be ({self.num_trips}, 4), got {tuple(v.shape)}")
+        with torch.no_grad():
+            self.xy.copy_(v[:, :2])
+            self.yaw.copy_(v[:, 2])
+            self.z.copy_(v[:, 3])
 
     def values(self) -> np.ndarray:
         """(T, 4) float64 (dx, dy, yaw, dz) per trip."""
