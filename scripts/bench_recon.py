@@ -209,7 +209,8 @@ def report(name: str, r: dict, v_w: int, v_h: int) -> None:
     print(f"  step {r['step_ms_median']:.2f} ms = {r['it_per_s']:.1f} it/s | render-only fwd+bwd "
           f"{r['render_fwd_bwd_ms_median']:.2f} ms (step/render {r['ratio_step_to_render_only']:.2f}x) | "
           f"vs reference 36 it/s: {r['ratio_to_reference_36_it_s']:.2f}x (target >= 4x)")
-    print("  breakdown (ms, synchronised): " + ", ".join(f"{k} {x:.2f}" for k, x in r["breakdown_ms"].items()))
+    print("  breakdown (ms, synchronised): " + ", ".join(f"{k} {x:.2f}" for k, x in r["breakdown_ms"].items())
+          + f" | construction {r['construct_s']:.1f} s")
 
 
 def main() -> None:
@@ -239,14 +240,18 @@ def main() -> None:
     steps = args.steps or (200 if cuda else 30)
     warmup = args.warmup if args.warmup is not None else (20 if cuda else 3)
     build, scene = world_recon(args, device) if args.world else synthetic_recon(args, device)
+    t0 = time.perf_counter()
     recon = build({}, None)
+    construct_s = time.perf_counter() - t0  # with pose_correction: the trips' registration included
     v = recon.views
     dev_name = torch.cuda.get_device_name(device) if cuda else f"cpu ({platform.processor() or platform.machine()})"
-    res = {"device": dev_name, **scene, "main": measure(recon, device, steps, warmup)}
+    res = {"device": dev_name, **scene, "main": {"construct_s": construct_s, **measure(recon, device, steps, warmup)}}
     if args.baseline is not None or args.baseline_exact_cull:
         del recon  # one model at a time on the device
+        t0 = time.perf_counter()
         base = build(parse_overrides(args.baseline or []), False if args.baseline_exact_cull else None)
-        res["baseline"] = {"overrides": args.baseline or [], **measure(base, device, steps, warmup)}
+        res["baseline"] = {"overrides": args.baseline or [], "construct_s": time.perf_counter() - t0,
+                           **measure(base, device, steps, warmup)}
         res["speedup_vs_baseline"] = res["main"]["it_per_s"] / res["baseline"]["it_per_s"]
     print(json.dumps(res, indent=1))
     print(f"\n{res['scene']} on {dev_name}")

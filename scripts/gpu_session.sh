@@ -26,6 +26,9 @@ case $phase in
     source .gpu/setup.sh
     run bench_surfel python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
     run bench_recon python scripts/bench_recon.py --device cuda --out "$OUT/bench_recon.json"
+    # multi-trip pose correction (issue 17): its cost per step, the same scene split into 3 trips, off as baseline
+    run bench_recon_pose python scripts/bench_recon.py --device cuda --trips 3 --set pose_correction=true \
+        --baseline pose_correction=false --out "$OUT/bench_recon_pose.json"
     ;;
   train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
     source .gpu_extras/setup.sh
