@@ -3,7 +3,7 @@
 Problems: 50 queries x 20 points; 5-25 pseudo-labels, some of them fragments of one
 element interrupted by the mask; 0-8 predictions split into 2-3 subsegments (most of
 them predictions of a fragmented element, the rest distractors), others with 0-1
-subsegments. Costs come from mapping.train.costs (timed separately).
+subsegments. Costs come from mapping.train.assign.costs (timed separately).
 
 Timed on the same problems (one AssignmentProblem = one sample and decoder layer):
 - hungarian: plain one-to-one training (assign mask_aware=False);
@@ -46,8 +46,8 @@ from ortools.sat.python import cp_model
 from scipy.optimize import linear_sum_assignment
 
 from mapping.conventions import BEV, NUM_POINTS, normalize_points
-from mapping.train.assign import AssignConfig, assign, assign_batch
-from mapping.train.costs import AssignmentProblem, CostConfig, build_problem, build_problems, stack_subsegments
+from mapping.train.assign import AssignConfig, AssignmentProblem, CostConfig, assign, assign_batch
+from mapping.train.assign.costs import build_problem, build_problems, stack_subsegments
 
 Q = 50
 
@@ -145,7 +145,7 @@ class Inputs:
     points: torch.Tensor  # (Q, L, 2) normalised
     label_classes: torch.Tensor  # (G,)
     label_points: torch.Tensor  # (G, L, 2)
-    subsegments: list  # (Q,) (k, L, 2) or None
+    subsegments: list  # (Q,) (k, L, 2) or 
 
     def problem(self, cost_cfg: CostConfig) -> AssignmentProblem:
         labels = (self.label_classes, self.label_points)
@@ -188,7 +188,7 @@ def reference_program(problem: AssignmentProblem, touches: np.ndarray):
         subsets += itertools.combinations(touch, size)
     subsets = [s for s in subsets if len({int(problem.label_classes[j]) for j in s}) == 1]
     if not subsets:
-        return None
+        return 
     o2m = np.full((len(split), len(subsets)), np.inf)
     for p, i in enumerate(split):
         rows = starts[i] + np.arange(counts[i])
@@ -322,7 +322,7 @@ def main() -> None:
         try:
             import pulp  # noqa: F401, PLC0415
         except ImportError:
-            raise SystemExit("PuLP is not installed: pip install -e '.[bench]' (or --reference cpsat)") from None
+            raise SystemExit("PuLP is not installed: pip install -e '.[bench]' (or --reference cpsat)") from 
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
     cost_cfg = CostConfig()

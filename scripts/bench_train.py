@@ -39,13 +39,13 @@ from mapping.configs import register_configs, to_dataclass
 from mapping.conventions import MASK_SPLIT_SHAPE, POLYGON_CLASSES, normalize_points
 from mapping.geometry import resample_polyline
 from mapping.model import MapModel, ModelConfig
-from mapping.train.assign import AssignConfig, assign
+from mapping.train.assign import AssignConfig, CostConfig, assign
 from mapping.train.config import LossConfig, TrainConfig
-from mapping.train.costs import CostConfig, build_problem
+from mapping.train.assign.costs import build_problem
 from mapping.train.dataset import Batch
 from mapping.train.losses import MapCriterion, _resized_mask
 from mapping.train.losses_raster import rendered_dice_loss
-from mapping.train.matching import Matching, hungarian_match, make_assigner, split_predictions
+from mapping.train.assign.matching import Matching, hungarian_match, make_assigner, split_predictions
 from mapping.train.trainer import build_optimizer
 
 CONF = Path(__file__).resolve().parents[1] / "conf"

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from mapping.train import assign_solver as lp
-from mapping.train.assign import AssignConfig, SolveStatus, assign, assign_batch, candidate_subsets
-from mapping.train.costs import AssignmentProblem, CostConfig, build_problem
+from mapping.train.assign import program as lp
+from mapping.train.assign import AssignConfig, AssignmentProblem, CostConfig, SolveStatus, assign, assign_batch, candidate_subsets
+from mapping.train.assign.costs import build_problem
 
 SCALE = 1e4
 # every same-class subset is a candidate: the program brute force enumerates

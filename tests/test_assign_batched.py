@@ -15,10 +15,10 @@ from mapping.conventions import BEV, MASK_SPLIT_SHAPE, MapClass
 from mapping.geometry import split_by_mask
 from mapping.model.model import MapOutputs
 from mapping.model.view_transform import DepthBins
-from mapping.train import assign_solver as lp
-from mapping.train.assign import AssignConfig, SolveStatus, assign, assign_batch
-from mapping.train.costs import AssignmentProblem, CostConfig, build_problem, build_problems
-from mapping.train.matching import HungarianAssigner, MaskAwareAssigner, hungarian_match
+from mapping.train.assign import program as lp
+from mapping.train.assign import AssignConfig, AssignmentProblem, CostConfig, SolveStatus, assign, assign_batch
+from mapping.train.assign.costs import build_problem, build_problems
+from mapping.train.assign.matching import HungarianAssigner, MaskAwareAssigner, hungarian_match
 
 L = 20
 COST = CostConfig(dice_shape=(16, 8))  # small rasters: warp's CPU backend is serial

@@ -290,7 +290,7 @@ def _model_cfg(num_classes: int):
 def test_four_class_training_step(fake_world, tmp_path):
     from mapping.train.assign import AssignConfig  # noqa: PLC0415
     from mapping.train.config import AugmentConfig, DataConfig, TrainConfig  # noqa: PLC0415
-    from mapping.train.costs import CostConfig  # noqa: PLC0415
+    from mapping.train.assign import CostConfig  # noqa: PLC0415
     from mapping.train.dataset import collate  # noqa: PLC0415
     from mapping.train.run import build_trainer  # noqa: PLC0415
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from mapping.conventions import BEV, normalize_points
-from mapping.train.costs import focal_class_cost, point_l1_cost
+from mapping.train.assign.costs import focal_class_cost, point_l1_cost
 from mapping.train.losses_raster import (
     masked_dice_loss,
     normalized_to_pixels,
@@ -99,7 +99,8 @@ def test_focal_cost_prefers_confident_class():
 
 def test_element_costs_combine_the_three_terms(device):
     from engine.kernels.soft_raster import _soft_raster
-    from mapping.train.costs import CostConfig, dice_cost, element_costs
+    from mapping.train.assign import CostConfig
+    from mapping.train.assign.costs import dice_cost, element_costs
 
     dev = torch.device(device)
     cfg = CostConfig()

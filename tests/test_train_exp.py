@@ -34,7 +34,7 @@ from mapping.train.assign import AssignConfig
 from mapping.train.config import DataConfig, LossConfig, TrainConfig
 from mapping.train.losses import MapCriterion
 from mapping.train.losses_raster import rendered_dice_loss
-from mapping.train.matching import Matching
+from mapping.train.assign.matching import Matching
 from mapping.train.run import pseudo_label_store
 from tests.test_train_losses import MAP_ONLY, _batch, _outputs, _result
 

@@ -11,9 +11,8 @@ from hydra import compose, initialize_config_dir
 
 from mapping.configs import register_configs, to_dataclass
 from mapping.model.config import ModelConfig
-from mapping.train.assign import AssignConfig
+from mapping.train.assign import AssignConfig, CostConfig
 from mapping.train.config import AugmentConfig, DataConfig, LossConfig, TrainConfig
-from mapping.train.costs import CostConfig
 from mapping.train.dataset import collate
 from mapping.train.run import build_trainer
 from mapping.train.trainer import build_optimizer, lr_factor

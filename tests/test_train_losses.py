@@ -24,7 +24,7 @@ from mapping.train.losses import (
     sigmoid_focal_loss,
 )
 from mapping.train.losses_raster import rendered_dice_loss
-from mapping.train.matching import Matching
+from mapping.train.assign.matching import Matching
 
 LOG2 = math.log(2.0)
 

@@ -11,9 +11,9 @@ import torch
 from mapping.conventions import BEV, MapClass
 from mapping.model.model import MapOutputs
 from mapping.model.view_transform import DepthBins
-from mapping.train.assign import SolveStatus
-from mapping.train.costs import CostConfig, element_costs
-from mapping.train.matching import HungarianAssigner, hungarian_match
+from mapping.train.assign import CostConfig, SolveStatus
+from mapping.train.assign.costs import element_costs
+from mapping.train.assign.matching import HungarianAssigner, hungarian_match
 
 L = 6
 
@@ -93,7 +93,7 @@ def test_assigner_per_layer_and_sample_with_empty_sample():
 
 def test_mask_aware_assigner_matches_fragments_one_to_many():
     from mapping.train.assign import AssignConfig
-    from mapping.train.matching import MaskAwareAssigner
+    from mapping.train.assign.matching import MaskAwareAssigner
 
     n = 20
     u = torch.linspace(0.2, 0.8, n)

@@ -1,6 +1,6 @@
 """Training losses of the online map model (MapTRv2, MapVR, and the paper's mask-aware variants).
 
-Per decoder layer, given that layer's matchings (mapping.train.matching), with N_pos the
+Per decoder layer, given that layer's matchings (mapping.train.assign.matching), with N_pos the
 number of matched predictions in the batch (averaged over processes under DDP, >= 1):
 - cls: sigmoid focal loss (alpha 0.25, gamma 2) over every prediction and class, the
   target one-hot of the class of its assigned label(s), summed / N_pos. With
@@ -35,7 +35,7 @@ from mapping.model.model import MapOutputs
 from mapping.train.config import LossConfig
 from mapping.train.dataset import Batch
 from mapping.train.losses_raster import rendered_dice_loss
-from mapping.train.matching import Matching
+from mapping.train.assign.matching import Matching
 
 _EXTENT = (BEV.x_range[1] - BEV.x_range[0], BEV.y_range[1] - BEV.y_range[0])  # metres per unit of (u, v)
 

@@ -39,7 +39,7 @@ from mapping.train import ddp
 from mapping.train.assign import AssignConfig
 from mapping.train.config import LABEL_STORE_AUTO, DataConfig, TrainConfig
 from mapping.train.dataset import MapDataset, TargetSpec, centerline_targets, keyframes
-from mapping.train.matching import make_assigner
+from mapping.train.assign.matching import make_assigner
 from mapping.train.subset import gt_subset
 from mapping.train.trainer import Trainer
 

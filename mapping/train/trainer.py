@@ -1,7 +1,7 @@
 """The training loop: optimiser, schedule, AMP, checkpoints, logs, evaluation and the run report.
 
 A step is: model forward (fp16 autocast on CUDA), assignment per decoder layer and
-sample (mapping.train.matching), losses (mapping.train.losses), backward, gradient
+sample (mapping.train.assign.matching), losses (mapping.train.losses), backward, gradient
 clipping, AdamW step, LR schedule step. The schedule counts optimiser steps:
 lr(step) = lr x cosine(step / total) x warm-up(step), cosine from 1 down to
 min_lr_ratio over epochs x steps-per-epoch, warm-up linear from warmup_ratio to 1
@@ -41,7 +41,7 @@ from mapping.train.config import TrainConfig
 from mapping.train.dataset import Batch, MapDataset, collate
 from mapping.train.evaluation import evaluate, mean_ap_summary, predict
 from mapping.train.losses import Losses, MapCriterion
-from mapping.train.matching import Assigner
+from mapping.train.assign.matching import Assigner
 from mapping.train.semisup import checkpoint_steps, flatten_config, load_pretrained_weights
 
 log = logging.getLogger("mapping.train")

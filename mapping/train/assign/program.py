@@ -1,4 +1,4 @@
-"""The integer program behind mapping.train.assign: candidates, bounds, Hungarian, CP-SAT.
+"""The integer program behind mapping.train.assign.hybrid: candidates, bounds, Hungarian, CP-SAT.
 
 All costs here are int64 (scaled and rounded by the caller). The label x column table
 has one row per label and columns [Q predictions | G dummies]; a dummy column means
@@ -30,7 +30,7 @@ import numpy as np
 from ortools.sat.python import cp_model
 from scipy.optimize import linear_sum_assignment
 
-from mapping.train.costs import AssignmentProblem
+from mapping.train.assign.problem import AssignmentProblem
 
 
 class SolveStatus(str, enum.Enum):

@@ -2,16 +2,16 @@
 
 Two assigners with one interface, `assigner(outputs, batch) -> matchings[layer][sample]`:
 - HungarianAssigner: MapTR's one-to-one assignment, scipy's linear_sum_assignment on
-  c_o2o (mapping.train.costs.element_costs: focal class cost, permutation-invariant
+  c_o2o (mapping.train.assign.costs.element_costs: focal class cost, permutation-invariant
   point L1 and, when its weight is > 0, the rendered-mask Dice cost).
 - MaskAwareAssigner: the paper's hybrid one-to-one / one-to-many assignment: each
   prediction is split by the sample's BEV mask (mapping.geometry.split_by_mask on
   Batch.bev_mask; a prediction whose top class is ped_crossing is split as a ring), the
-  costs built by mapping.train.costs.build_problems and the programs solved by
-  mapping.train.assign.assign_batch.
+  costs built by mapping.train.assign.costs.build_problems and the programs solved by
+  mapping.train.assign.hybrid.assign_batch.
 Both evaluate the costs of every decoder layer and sample in one batched pass on the
 predictions' device and copy them to the host once.
-Both return AssignmentResult records (mapping.train.assign) wrapped with what the losses
+Both return AssignmentResult records (mapping.train.assign.hybrid) wrapped with what the losses
 need beyond the assignment: which predictions lie entirely in unobserved cells.
 Costs are computed without gradients; points are the model's normalised (u, v).
 """
@@ -29,8 +29,9 @@ from scipy.optimize import linear_sum_assignment
 from mapping.conventions import POLYGON_CLASSES
 from mapping.geometry import split_by_mask
 from mapping.model.model import MapOutputs
-from mapping.train.assign import AssignConfig, AssignmentResult, SolveStatus, assign_batch
-from mapping.train.costs import CostConfig, build_problems, element_costs
+from mapping.train.assign.config import AssignConfig, CostConfig
+from mapping.train.assign.costs import build_problems, element_costs
+from mapping.train.assign.hybrid import AssignmentResult, SolveStatus, assign_batch
 from mapping.train.dataset import Batch
 
 

@@ -13,7 +13,7 @@ built from each subsegment's candidates_per_subsegment nearest labels of that cl
 within max_label_distance_m (overlap_distance), kept when the optimal local matching
 pairs every label with a subsegment within that distance.
 
-Solution, exact over the candidate set (mapping.train.assign_solver):
+Solution, exact over the candidate set (mapping.train.assign.program):
 1. Costs become integers, round(cost * cost_scale); Hungarian and CP-SAT solve the same
    integer program, so their optima agree exactly.
 2. Hungarian (scipy) of labels against predictions plus one dummy "unassigned" column
@@ -25,7 +25,7 @@ Solution, exact over the candidate set (mapping.train.assign_solver):
    the gap to the best known solution.
 4. What the bound leaves is usually a handful of candidate subsets: an exact search over
    their disjoint combinations, each completed by the Hungarian algorithm and pruned by
-   bound + reduced costs (assign_solver.enumerate_subsets), up to enumeration_limit
+   bound + reduced costs (program.enumerate_subsets), up to enumeration_limit
    completions; past it, CP-SAT (one worker, fixed seed, deterministic time limit, the
    best known solution as hint) on the variables left.
 
@@ -38,50 +38,16 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.configs import register_group
-from mapping.train import assign_solver as lp
-from mapping.train.assign_solver import Candidates, Solution, SolveStatus
-from mapping.train.costs import AssignmentProblem, CostConfig
+from mapping.train.assign import program as lp
+from mapping.train.assign.config import AssignConfig
+from mapping.train.assign.problem import AssignmentProblem
+from mapping.train.assign.program import Candidates, Solution, SolveStatus
 
-__all__ = ["AssignConfig", "AssignmentResult", "SolveStatus", "assign", "assign_batch", "candidate_subsets"]
-
-
-@dataclass
-class AssignConfig:
-    """Schema of the Hydra group `assign`."""
-
-    mask_aware: bool = True  # False: plain one-to-one Hungarian on c_o2o
-    cost: CostConfig = field(default_factory=CostConfig)
-    cost_scale: float = 1e4  # integer cost units per unit of cost
-    max_subset_size: int = 4  # predictions with more subsegments take no one-to-many match
-    candidates_per_subsegment: int = 3  # nearest labels per subsegment; 0: every label of the class
-    max_label_distance_m: float = 5.0  # overlap_distance bound; .inf: no spatial bound
-    cap_o2o_of_splittable: bool = True  # paper: x_i + y_i <= 1 for every prediction
-    use_relaxation_bound: bool = True  # step 3 (exact); False: the whole program goes to CP-SAT
-    enumeration_limit: int = 64  # step 4 by exact search up to this many Hungarian completions; 0: always CP-SAT
-    deterministic_time_limit: float = 1.0  # CP-SAT deterministic seconds (reproducible)
-    time_limit_s: float = 2.0  # CP-SAT wall-clock safety net
-    num_threads: int = 4  # samples solved concurrently by assign_batch
-
-    def __post_init__(self) -> None:
-        if not self.cost_scale > 0:
-            raise ValueError(f"assign.cost_scale must be > 0, got {self.cost_scale}")
-        if self.max_subset_size < 2 and self.mask_aware:
-            raise ValueError(f"assign.max_subset_size must be >= 2, got {self.max_subset_size}")
-        if self.candidates_per_subsegment < 0:
-            raise ValueError(f"assign.candidates_per_subsegment must be >= 0, got {self.candidates_per_subsegment}")
-        if not self.max_label_distance_m > 0:
-            raise ValueError(f"assign.max_label_distance_m must be > 0, got {self.max_label_distance_m}")
-        if not (self.deterministic_time_limit > 0 and self.time_limit_s > 0):
-            raise ValueError("assign.deterministic_time_limit and assign.time_limit_s must be > 0")
-        if self.enumeration_limit < 0:
-            raise ValueError(f"assign.enumeration_limit must be >= 0, got {self.enumeration_limit}")
-        if self.num_threads < 1:
-            raise ValueError(f"assign.num_threads must be >= 1, got {self.num_threads}")
+__all__ = ["AssignmentResult", "SolveStatus", "assign", "assign_batch", "candidate_subsets"]
 
 
 @dataclass(frozen=True)
@@ -223,4 +189,3 @@ def assign_batch(
     return out
 
 
-register_group("assign", "mapping.train.assign:AssignConfig")

@@ -34,76 +34,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mapping.conventions import BEV, DICE_COST_SHAPE, POLYGON_CLASSES, BevGrid
+from mapping.conventions import BEV, POLYGON_CLASSES, BevGrid
 from mapping.geometry import MaskSplit, permutations_torch
+from mapping.train.assign.config import CostConfig
+from mapping.train.assign.problem import AssignmentProblem
 from mapping.train.losses_raster import render_elements
-
-
-def _tuple(obj: object, name: str) -> None:
-    value = getattr(obj, name)
-    if isinstance(value, list):
-        object.__setattr__(obj, name, tuple(value))
-
-
-@dataclass
-class CostConfig:
-    """Weights and raster settings of c_o2o (REFERENCE: focal 2, point L1 1, Dice 10 on 64 x 128)."""
-
-    cls_weight: float = 2.0
-    pts_weight: float = 1.0
-    dice_weight: float = 10.0
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    dice_shape: tuple[int, int] = DICE_COST_SHAPE  # (rows along x, cols along y)
-    tau_line: float = 2.0  # squared pixels of dice_shape
-    tau_polygon: float = 4.0
-
-    def __post_init__(self) -> None:
-        _tuple(self, "dice_shape")
-        if len(self.dice_shape) != 2 or min(self.dice_shape) < 1:
-            raise ValueError(f"cost.dice_shape must be (H, W) >= 1, got {self.dice_shape}")
-        for name in ("cls_weight", "pts_weight", "dice_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"cost.{name} must be >= 0, got {getattr(self, name)}")
-        if not (self.tau_line > 0 and self.tau_polygon > 0):
-            raise ValueError(f"cost.tau_line / tau_polygon must be > 0, got {self.tau_line}, {self.tau_polygon}")
-
-
-@dataclass(frozen=True)
-class AssignmentProblem:
-    """Host-side costs of one sample and decoder layer; the input of mapping.train.assign."""
-
-    o2o_cost: np.ndarray  # (Q, G) float64 c_o2o(q_i, g_j), the mask ignored
-    label_classes: np.ndarray  # (G,) int64 map class of each label
-    sub_owner: np.ndarray  # (S,) int64 prediction of each subsegment, non-decreasing
-    sub_cost: np.ndarray  # (S, G) float64 c_o2o(s, g_j) of every subsegment
-    sub_distance: np.ndarray  # (S, G) float64 metres, overlap_distance (spatial plausibility)
-
-    def __post_init__(self) -> None:
-        q, g = self.o2o_cost.shape
-        s = self.sub_owner.shape[0]
-        if self.label_classes.shape != (g,):
-            raise ValueError(f"label_classes must be ({g},), got {self.label_classes.shape}")
-        for name in ("sub_cost", "sub_distance"):
-            if getattr(self, name).shape != (s, g):
-                raise ValueError(f"{name} must be ({s}, {g}), got {getattr(self, name).shape}")
-        for name in ("o2o_cost", "sub_cost"):
-            if not np.isfinite(getattr(self, name)).all():
-                raise ValueError(f"{name} must be finite")
-        if s and (self.sub_owner.min() < 0 or self.sub_owner.max() >= q or np.any(np.diff(self.sub_owner) < 0)):
-            raise ValueError(f"sub_owner must be non-decreasing prediction indices in 0..{q - 1}")
-
-    @property
-    def num_predictions(self) -> int:
-        return int(self.o2o_cost.shape[0])
-
-    @property
-    def num_labels(self) -> int:
-        return int(self.o2o_cost.shape[1])
-
-    def subsegment_counts(self) -> np.ndarray:
-        """(Q,) number of subsegments of each prediction."""
-        return np.bincount(self.sub_owner, minlength=self.num_predictions)
 
 
 def focal_class_cost(logits: torch.Tensor, label_classes: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
