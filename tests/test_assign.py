@@ -131,7 +131,7 @@ def test_hungarian_fast_path_equals_cpsat(rng):
         table = lp.label_table(o2o, lp.unassigned_penalty(o2o, none, g))
         hung = lp.Solution(lp.hungarian(table), ())
         keep = np.ones(table.shape, dtype=bool)
-        sat, status = lp.solve_cpsat(p, table, none, keep, np.zeros(0, bool), hung, True, 1.0, 5.0)
+        sat, status = lp.solve_cpsat(p, table, none, keep, np.zeros(0, bool), hung, True, 1.0, lp.Deadline.after(5.0))
         assert status == SolveStatus.OPTIMAL
         assert table[np.arange(g), sat.col].sum() == table[np.arange(g), hung.col].sum()
         assert len(r.unassigned) == max(0, g - q)
@@ -145,6 +145,53 @@ def test_time_limit_still_gives_a_valid_assignment(rng):
     assert r.status in (SolveStatus.FEASIBLE, SolveStatus.FALLBACK, SolveStatus.OPTIMAL)
     _check_valid(p, r)
     assert r.cost >= assign(p, AssignConfig(candidates_per_subsegment=0, max_label_distance_m=math.inf)).cost - 1e-9
+
+
+def test_huge_finite_costs_are_scaled_safely(rng):
+    # costs near 1e15: x cost_scale 1e4 would pass int64 (9.2e18); the scale drops to a power of two
+    # that keeps every total exact instead, and the assignment is still optimal in the real costs
+    assert lp.integer_scale(10.0, 1e4) == 1e4 and lp.integer_scale(1e15, 1e4) == 2.0**-19
+    for _ in range(15):
+        q, g = int(rng.integers(2, 5)), int(rng.integers(1, 5))
+        p = _problem(rng, q, g, rng.integers(0, 3, size=q), num_classes=1)
+        huge = AssignmentProblem(p.o2o_cost * 1e15, p.label_classes, p.sub_owner, p.sub_cost * 1e15, p.sub_distance)
+        r = assign(huge, EXHAUSTIVE)
+        _check_valid(huge, r)
+        missing, cost = _brute_force(huge)
+        assert len(r.unassigned) == missing
+        assert r.cost == pytest.approx(cost, rel=1e-9)
+    with pytest.raises(ValueError, match="finite"):
+        lp.integer_scale(math.inf, 1e4)
+
+
+def test_time_limit_bounds_the_whole_assignment(rng, monkeypatch):
+    # the limit runs from the call's start: CP-SAT gets what is left after the steps before it, a
+    # batch shares one limit, and once it has passed the best known solution (Hungarian) comes back
+    now = [0.0]
+    clock = lambda: now[0]  # noqa: E731
+    seen = []
+    real = lp.solve_cpsat
+
+    def spy(*args):
+        seen.append(args[-1].left())
+        out = real(*args)
+        now[0] += 1.0  # each solve "takes" a second
+        return out
+
+    monkeypatch.setattr(lp, "solve_cpsat", spy)
+    cfg = AssignConfig(candidates_per_subsegment=0, max_label_distance_m=math.inf, use_relaxation_bound=False,
+                       time_limit_s=2.5, num_threads=1)  # fmt: skip
+    problems = [_problem(rng, 6, 5, rng.integers(2, 4, size=6)) for _ in range(3)]
+    deadline = lp.Deadline.after(cfg.time_limit_s, clock)
+    now[0] = 0.5  # spent before the first solve (costs, candidates)
+    results = assign_batch(problems, cfg, deadline=deadline)
+    assert seen == [2.0, 1.0]
+    assert [r.status for r in results][:2] != [SolveStatus.TIME_LIMIT] * 2 and results[2].status == SolveStatus.TIME_LIMIT
+    for p, r in zip(problems, results):
+        _check_valid(p, r)
+    late = assign(problems[0], cfg, lp.Deadline(now[0] - 1.0, clock))
+    assert late.status == SolveStatus.TIME_LIMIT and len(seen) == 2  # no solve started past the limit
+    _check_valid(problems[0], late)
 
 
 def test_degenerate_inputs(rng):

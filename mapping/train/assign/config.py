@@ -52,7 +52,9 @@ class AssignConfig:
     use_relaxation_bound: bool = True  # step 3 (exact); False: the whole program goes to CP-SAT
     enumeration_limit: int = 64  # step 4 by exact search up to this many Hungarian completions; 0: always CP-SAT
     deterministic_time_limit: float = 1.0  # CP-SAT deterministic seconds (reproducible)
-    time_limit_s: float = 2.0  # CP-SAT wall-clock safety net
+    # wall-clock limit of one assignment call (assign: one problem; assign_batch / an assigner: a training
+    # step's), from entry to return, CP-SAT and the fallback included; unsolved problems keep the best known
+    time_limit_s: float = 2.0
     num_threads: int = 4  # samples solved concurrently by assign_batch
 
     def __post_init__(self) -> None:

@@ -24,6 +24,8 @@ from __future__ import annotations
 import enum
 import itertools
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +43,50 @@ class SolveStatus(str, enum.Enum):
     OPTIMAL = "optimal"  # CP-SAT proved optimality
     FEASIBLE = "feasible"  # CP-SAT stopped at a limit with a solution at least as good as the hint
     FALLBACK = "fallback"  # CP-SAT returned no solution: the best known one (the hint)
+    TIME_LIMIT = "time_limit"  # the assignment's wall-clock limit passed first: the best solution known then
+
+
+# Integer costs: |round(cost x scale)| <= MAX_SCALED_COST. With at most MAX_LABELS labels the
+# unassigned penalty stays below 2^43 and every total, bound and dual below 2^53: exact in the
+# float64 of scipy's Hungarian and of the batched solver, and far inside CP-SAT's int64 range.
+MAX_SCALED_COST = 2.0**31
+MAX_LABELS = 1024
+
+
+def integer_scale(max_abs_cost: float, cost_scale: float) -> float:
+    """cost_scale, or (when costs that large would pass MAX_SCALED_COST) the largest power of two that keeps
+    every |scaled cost| <= MAX_SCALED_COST. Exact (frexp / ldexp), so the host and the device agree."""
+    if not math.isfinite(max_abs_cost):
+        raise ValueError(f"assignment costs must be finite, got max |cost| {max_abs_cost}")
+    if max_abs_cost * cost_scale <= MAX_SCALED_COST:
+        return cost_scale
+    _, exp = math.frexp(MAX_SCALED_COST / max_abs_cost)  # value = m 2^exp, 0.5 <= m < 1
+    return math.ldexp(1.0, exp - 1)
+
+
+def scaled(cost: np.ndarray, scale: float) -> np.ndarray:
+    return np.rint(cost * scale).astype(np.int64)
+
+
+Clock = Callable[[], float]  # monotonic seconds (time.monotonic; tests pass their own)
+
+
+@dataclass(frozen=True)
+class Deadline:
+    """A wall-clock limit: `at` on `clock`'s scale (inf: none)."""
+
+    at: float = math.inf
+    clock: Clock = time.monotonic
+
+    @staticmethod
+    def after(seconds: float, clock: Clock = time.monotonic) -> "Deadline":
+        return Deadline(clock() + seconds, clock)
+
+    def left(self) -> float:
+        return self.at - self.clock() if math.isfinite(self.at) else math.inf
+
+    def passed(self) -> bool:
+        return self.left() <= 0.0
 
 
 @dataclass(frozen=True)
@@ -245,11 +291,14 @@ def reduced_subset_costs(cands: Candidates, relax: Relaxation) -> np.ndarray:
     return cands.cost - relax.u[cands.pred] - v_sum
 
 
-def upper_bound(table: np.ndarray, cands: Candidates, relax: Relaxation, hungarian_col: np.ndarray):
+def upper_bound(
+    table: np.ndarray, cands: Candidates, relax: Relaxation, hungarian_col: np.ndarray, deadline: Deadline = Deadline()
+):
     """A good hybrid solution (the CP-SAT hint; its cost bounds the optimum from above).
 
     Start from the subsets the relaxation took completely, then add candidates greedily in
-    order of reduced cost while that lowers the total (one Hungarian solve per try).
+    order of reduced cost while that lowers the total (one Hungarian solve per try), until
+    the deadline passes.
     """
     g = table.shape[0]
     best, best_cost = Solution(hungarian_col, ()), int(table[np.arange(g), hungarian_col].sum())
@@ -261,6 +310,8 @@ def upper_bound(table: np.ndarray, cands: Candidates, relax: Relaxation, hungari
     reduced = reduced_subset_costs(cands, relax)
     for n in np.argsort(reduced, kind="stable"):
         n = int(n)
+        if deadline.passed():
+            break
         used = {j for m in chosen for j in cands.labels[m]}
         if n in chosen or used & set(cands.labels[n]) or any(cands.pred[m] == cands.pred[n] for m in chosen):
             continue
@@ -271,9 +322,17 @@ def upper_bound(table: np.ndarray, cands: Candidates, relax: Relaxation, hungari
 
 
 def enumerate_subsets(
-    table: np.ndarray, cands: Candidates, reduced_y: np.ndarray, bound: int, hint: Solution, upper: int, limit: int
-) -> Solution | None:
-    """The optimum by exhaustive search over the candidate subsets, or None past `limit` completions.
+    table: np.ndarray,
+    cands: Candidates,
+    reduced_y: np.ndarray,
+    bound: int,
+    hint: Solution,
+    upper: int,
+    limit: int,
+    deadline: Deadline = Deadline(),
+) -> tuple[Solution | None, bool]:
+    """(the optimum by exhaustive search over the candidate subsets, True), (None, False) past `limit`
+    completions, or (the best solution found, False) when the deadline passes first.
 
     A hybrid solution costs at least bound + the reduced costs of its subsets (the
     relaxation's dual is feasible for the hybrid LP and its objective is `bound`), so
@@ -293,7 +352,9 @@ def enumerate_subsets(
         if chosen:
             done += 1
             if done > limit:
-                return None
+                return None, False
+            if deadline.passed():
+                return best, False
             sol, cost = _complete(table, cands, list(chosen))
             if cost < best_cost:
                 best, best_cost = sol, cost
@@ -307,13 +368,14 @@ def enumerate_subsets(
             if used.intersection(cands.labels[n]):
                 continue
             stack.append((at + 1, chosen + (n,), red + int(reduced_y[n])))
-    return best
+    return best, True
 
 
 def solve_cpsat(
-    problem, table, cands, keep_x, keep_y, hint: Solution, capped: bool, det_limit: float, wall_limit: float
+    problem, table, cands, keep_x, keep_y, hint: Solution, capped: bool, det_limit: float, deadline: Deadline
 ):
-    """CP-SAT over the kept variables -> (Solution, status)."""
+    """CP-SAT over the kept variables -> (Solution, status); the hint with TIME_LIMIT once the deadline passed
+    (the model's construction counts: CP-SAT gets the time left after it)."""
     g = table.shape[0]
     q = problem.num_predictions
     splittable = problem.subsegment_counts() >= 2
@@ -364,7 +426,10 @@ def solve_cpsat(
     solver.parameters.symmetry_level = 0
     solver.parameters.cp_model_probing_level = 0
     solver.parameters.max_deterministic_time = det_limit
-    solver.parameters.max_time_in_seconds = wall_limit
+    left = deadline.left()
+    if left <= 0.0:
+        return hint, SolveStatus.TIME_LIMIT
+    solver.parameters.max_time_in_seconds = min(left, 1e9)
     code = solver.solve(model)
     if code not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
         return hint, SolveStatus.FALLBACK
