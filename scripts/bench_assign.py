@@ -145,7 +145,7 @@ class Inputs:
     points: torch.Tensor  # (Q, L, 2) normalised
     label_classes: torch.Tensor  # (G,)
     label_points: torch.Tensor  # (G, L, 2)
-    subsegments: list  # (Q,) (k, L, 2) or 
+    subsegments: list  # (Q,) (k, L, 2) or None
 
     def problem(self, cost_cfg: CostConfig) -> AssignmentProblem:
         labels = (self.label_classes, self.label_points)
@@ -188,7 +188,7 @@ def reference_program(problem: AssignmentProblem, touches: np.ndarray):
         subsets += itertools.combinations(touch, size)
     subsets = [s for s in subsets if len({int(problem.label_classes[j]) for j in s}) == 1]
     if not subsets:
-        return 
+        return None
     o2m = np.full((len(split), len(subsets)), np.inf)
     for p, i in enumerate(split):
         rows = starts[i] + np.arange(counts[i])
@@ -322,7 +322,7 @@ def main() -> None:
         try:
             import pulp  # noqa: F401, PLC0415
         except ImportError:
-            raise SystemExit("PuLP is not installed: pip install -e '.[bench]' (or --reference cpsat)") from 
+            raise SystemExit("PuLP is not installed: pip install -e '.[bench]' (or --reference cpsat)") from None
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
     cost_cfg = CostConfig()

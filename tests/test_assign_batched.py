@@ -3,6 +3,7 @@ enumeration equals its definition; the exact subset search agrees with CP-SAT.""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -17,7 +18,7 @@ from mapping.model.model import MapOutputs
 from mapping.model.view_transform import DepthBins
 from mapping.train.assign import program as lp
 from mapping.train.assign import AssignConfig, AssignmentProblem, CostConfig, SolveStatus, assign, assign_batch
-from mapping.train.assign.costs import build_problem, build_problems
+from mapping.train.assign.costs import build_problem, build_problems, element_costs, overlap_distance, pad_labels
 from mapping.train.assign.matching import HungarianAssigner, MaskAwareAssigner, hungarian_match
 
 L = 20
@@ -65,6 +66,7 @@ def _case(rng, layers=2, b=3, q=12, sizes=(7, 0, 11)):
 class _Batch:  # the part of a Batch the assigners read
     def __init__(self, labels, masks):
         self._labels, self.bev_mask, self.size = labels, masks, len(labels)
+        self.label_classes, self.label_points = pad_labels(*zip(*labels), L, labels[0][1])
 
     def labels(self, b):
         return self._labels[b]
@@ -93,7 +95,7 @@ def _assert_same_problem(a: AssignmentProblem, b: AssignmentProblem):
     assert np.array_equal(a.sub_owner, b.sub_owner) and np.array_equal(a.label_classes, b.label_classes)
 
 
-def test_build_problems_equals_build_problem_per_problem(device, rng):
+def test_build_problems_equal_the_cost_definitions_per_problem(device, rng):
     dev = torch.device(device)
     logits, points, labels, masks = _case(rng)
     layers, b, q = logits.shape[:3]
@@ -108,20 +110,41 @@ def test_build_problems_equals_build_problem_per_problem(device, rng):
     split = split_by_mask(pt.flatten(0, 1), closed, masks.to(dev), normalized=True, num_points=L, mask_index=flat_mask)
     per_sample = ([c for c, _ in labels], [p for _, p in labels])
     batched = build_problems(lg, pt, sample, *per_sample, split.points, split.source, COST)
-    assert sum(int((p.subsegment_counts() >= 2).sum()) for p in batched) > 5  # the case splits predictions
+    assert sum(int(((c >= 2) & (c <= 4)).sum()) for c in (p.subsegment_counts() for p in batched)) > 5
     for k, (layer, s) in enumerate(order):
-        one = build_problem(lg[k], pt[k], *labels[s], _split_one(pt[k], lg[k], masks[s].to(dev)), COST)
-        _assert_same_problem(batched[k], one)
-        assert batched[k].num_labels == len(labels[s][0])
+        cls, lab = labels[s]
+        got = batched[k]
+        assert got.num_labels == len(cls) and np.array_equal(got.label_classes, cls.cpu().numpy())
+        one = _split_one(pt[k], lg[k], masks[s].to(dev))
+        assert np.array_equal(got.subsegment_counts(), one.num_pieces.cpu().numpy())
+        if len(cls) == 0:
+            continue
+        want = element_costs(lg[k], pt[k], cls, lab, COST).double().cpu().numpy()
+        np.testing.assert_allclose(got.o2o_cost, want, rtol=1e-5, atol=1e-5)  # float32 sums in another order
+        # slot subsegments (predictions with 2..4 pieces): costed like their prediction, distance by definition
+        counts = one.num_pieces.cpu().numpy()
+        starts = np.cumsum(counts) - counts
+        rows = np.concatenate([starts[i] + np.arange(counts[i]) for i in np.flatnonzero((counts >= 2) & (counts <= 4))]
+                              + [np.zeros(0, np.int64)])  # fmt: skip
+        owner = one.source.cpu().numpy()[rows]
+        if len(rows):
+            pieces = one.points[torch.from_numpy(rows).to(dev)]
+            want_sub = element_costs(lg[k][torch.from_numpy(owner).to(dev)], pieces, cls, lab, COST)
+            np.testing.assert_allclose(got.sub_cost[rows], want_sub.double().cpu().numpy(), rtol=1e-5, atol=1e-5)
+            want_d = overlap_distance(pieces, lab).double().cpu().numpy()
+            np.testing.assert_allclose(got.sub_distance[rows], want_d, rtol=1e-5, atol=1e-5)
+        others = np.setdiff1d(np.arange(len(got.sub_owner)), rows)
+        assert np.all(got.sub_cost[others] == 0) and np.all(np.isinf(got.sub_distance[others]))
     # one-to-one only: no subsegments at all
     plain = build_problems(lg, pt, sample, *per_sample, None, None, COST)
     for k, (layer, s) in enumerate(order):
-        np.testing.assert_allclose(plain[k].o2o_cost, batched[k].o2o_cost, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(plain[k].o2o_cost, batched[k].o2o_cost, rtol=1e-6, atol=1e-6)
         assert plain[k].sub_owner.size == 0
 
 
-def test_mask_aware_assigner_equals_per_sample_reference(rng):
-    cfg = AssignConfig(cost=COST, num_threads=1)
+@pytest.mark.parametrize("solver", ["host", "batched"])
+def test_mask_aware_assigner_equals_per_sample_reference(rng, solver):
+    cfg = AssignConfig(cost=COST, num_threads=1, solver=solver, workers=0)
     for _ in range(2):
         logits, points, labels, masks = _case(rng)
         matchings = MaskAwareAssigner(cfg)(_outputs(logits, points), _Batch(labels, masks))
@@ -148,6 +171,50 @@ def test_hungarian_assigner_equals_per_sample_matching(rng):
             got = matchings[layer][s].result
             assert got.cost == pytest.approx(ref.cost, abs=1e-4) and got.status == ref.status
             assert len(got.unassigned) == len(ref.unassigned) and (got.o2o >= 0).sum() == (ref.o2o >= 0).sum()
+
+
+def test_batched_problems_left_to_worker_processes(rng):
+    # one subset per combination only: problems with more surviving subsets go to the host path, here on a
+    # worker process; the results equal the host path's
+    logits, points, labels, masks = _case(rng)
+    outputs, batch = _outputs(logits, points), _Batch(labels, masks)
+    wide = dict(candidates_per_subsegment=4, max_label_distance_m=math.inf)
+    cfg = AssignConfig(cost=COST, num_threads=1, solver="batched", batched_subsets=1, workers=1, time_limit_s=120.0, **wide)
+    assigner = MaskAwareAssigner(cfg)
+    got = assigner(outputs, batch)
+    assert assigner.left_to_host > 0
+    want = MaskAwareAssigner(dataclasses.replace(cfg, solver="host"))(outputs, batch)
+    for layer in range(len(got)):
+        for a, b in zip(got[layer], want[layer]):
+            assert a.result.cost == pytest.approx(b.result.cost, abs=1e-9)
+            assert np.array_equal(a.fully_masked, b.fully_masked)
+
+
+def test_batched_candidates_equal_the_host_candidates(rng):
+    from mapping.train.assign.batched import _Hybrid
+    from mapping.train.assign.problem import ProblemBatch
+
+    for max_size, per, radius in ((4, 3, 4.0), (3, 4, math.inf), (4, 2, 2.5), (2, 1, 6.0)):
+        problems = []
+        for _ in range(12):
+            q, g = 7, int(rng.integers(0, 10))
+            counts = rng.integers(0, 5, size=q)
+            s = int(counts.sum())
+            problems.append(AssignmentProblem(
+                o2o_cost=rng.integers(0, 9, (q, g)) / 1.0, label_classes=rng.integers(0, 3, g).astype(np.int64),
+                sub_owner=np.repeat(np.arange(q), counts).astype(np.int64), sub_cost=rng.integers(-5, 20, (s, g)) / 1.0,
+                sub_distance=rng.integers(0, 12, (s, g)) / 2.0,
+            ))  # fmt: skip
+        cfg = AssignConfig(max_subset_size=max_size, candidates_per_subsegment=per, max_label_distance_m=radius)
+        h = _Hybrid(ProblemBatch.from_problems(problems, max_size), cfg)
+        c = h.cands
+        for k, p in enumerate(problems):
+            want = lp.candidate_subsets(p, lp.scaled(p.sub_cost, cfg.cost_scale), max_size, per, radius)
+            on = c.valid[k].numpy()
+            got = sorted((int(i), tuple(int(j) for j in js if j >= 0), int(v))
+                         for i, js, v in zip(c.pred[k].numpy()[on], c.labels[k].numpy()[on], c.cost[k].numpy()[on]))
+            assert got == sorted(zip(want.pred.tolist(), want.labels, want.cost.tolist()))
+            assert not bool(h.overflow[k])
 
 
 def _candidates_by_definition(p: AssignmentProblem, sub: np.ndarray, max_size, per, radius):

@@ -195,11 +195,11 @@ def _finished_run(folder: Path, config: dict, checkpoint: bool = True) -> None:
 
 def test_reusable_checkpoint(tmp_path):
     config = {"train": {"epochs": 2, "log_every": 10}, "model": {"w": 1}}
-    assert reusable_checkpoint(tmp_path / "none", config) is 
+    assert reusable_checkpoint(tmp_path / "none", config) is None
     _finished_run(tmp_path / "a", {**config, "resolved": {"label_store": "/s"}})
     assert reusable_checkpoint(tmp_path / "a", config) == tmp_path / "a" / "checkpoints" / "last.pt"
     neutral = {"train": {"epochs": 2, "log_every": 50}, "model": {"w": 1}}
-    assert reusable_checkpoint(tmp_path / "a", neutral) is not 
+    assert reusable_checkpoint(tmp_path / "a", neutral) is not None
     assert config_differences(config, {"train": {"epochs": 3, "log_every": 10}, "model": {"w": 1}}) == ["train.epochs"]
     assert config_differences(config, {**config, "assign": {"new_field": 1}}) == []  # a schema field added since
     with pytest.raises(ValueError, match=r"finished run of another config \(model.w\)"):
@@ -212,7 +212,7 @@ def test_reusable_checkpoint(tmp_path):
 def test_experiments_compose():
     cfg = _compose("+exp=semisup")
     data, train = to_dataclass(cfg.data, DataConfig), to_dataclass(cfg.train, TrainConfig)
-    assert (data.targets, data.gt_fraction, data.subset_seed) == ("gt", 0.1, 0) and train.init_from is 
+    assert (data.targets, data.gt_fraction, data.subset_seed) == ("gt", 0.1, 0) and train.init_from is None
     assert train.name == "semisup_f0.1" and train.log_dir == "/data/runs/semisup_f0.1"
     assert to_dataclass(cfg.semisup, SemisupConfig).pretrain_exp == ("multitrip",)
     twin = _compose("+exp=gt_fraction", "data.gt_fraction=0.25")

@@ -131,6 +131,23 @@ def test_elements_outside_grid_and_enclosing_polygon(device, rng):
     assert torch.isfinite(pts.grad).all()
 
 
+def test_inactive_elements_are_zero_and_get_no_gradient(device, rng):
+    pts, is_polygon = _elements(rng, 5, 6, SHAPE, torch.float64, device)
+    pts.requires_grad_(True)
+    active = torch.tensor([True, False, True, False, True], device=device)
+    out = soft_raster(pts, is_polygon, SHAPE, active=active)
+    ref = _soft_raster(pts, is_polygon, SHAPE, active=active)
+    full = soft_raster(pts, is_polygon, SHAPE)
+    torch.testing.assert_close(out, ref, atol=1e-12, rtol=0)
+    assert torch.all(out[~active] == 0) and torch.equal(out[active], full[active])
+    (grad,) = torch.autograd.grad(out, pts, torch.ones_like(out))
+    (grad_ref,) = torch.autograd.grad(ref, pts, torch.ones_like(ref))
+    assert torch.all(grad[~active] == 0)
+    torch.testing.assert_close(grad, grad_ref, atol=1e-9, rtol=1e-9)
+    with pytest.raises(ValueError, match="active"):
+        soft_raster(pts, is_polygon, SHAPE, active=active[:3])
+
+
 def test_empty_batch(device):
     pts = torch.zeros((0, 5, 2), device=device, requires_grad=True)
     out = soft_raster(pts, torch.zeros(0, dtype=torch.bool, device=device), SHAPE)

@@ -12,7 +12,9 @@ the element's edges (in pixels):
   sigmoid(s d^2 / tau_polygon) with s = +1 inside (even-odd rule), -1 outside.
 tau is in squared pixels. d is the minimum over edges; its gradient flows to the
 nearest edge (the first one on exact ties; ties at a shared vertex give the same
-gradient either way). Zero-length edges are the distance to their point.
+gradient either way). Zero-length edges are the distance to their point. An element
+switched off by `active` renders as zeros at almost no cost and gets no gradient (the
+padding of static-shape batches).
 
 Layers (as every differentiable kernel here): `soft_raster` validates inputs, the
 autograd Function `_SoftRasterFn` launches the forward / hand-written backward kernels
@@ -106,12 +108,15 @@ def _nearest_edge(points: wp.array3d(dtype=Any), m: int, n_edges: int, pr: Any, 
 @wp.kernel
 def soft_raster_fwd_kernel(
     points: wp.array3d(dtype=wp.Float),  # (M, L, 2) (row, col) pixels
-    is_polygon: wp.array(dtype=wp.int32),  # (M,)
+    is_polygon: wp.array(dtype=wp.int32),  # (M,) 1 polygon, 0 polyline, -1 inactive (zeros)
     tau_line: wp.Float,
     tau_polygon: wp.Float,
     out: wp.array3d(dtype=wp.Float),  # (M, H, W)
 ):
     m, r, c = wp.tid()
+    if is_polygon[m] < 0:
+        out[m, r, c] = type(tau_line)(0.0)
+        return
     pr = type(tau_line)(float(r) + 0.5)
     pc = type(tau_line)(float(c) + 0.5)
     polygon = is_polygon[m] != 0
@@ -140,7 +145,7 @@ def soft_raster_bwd_kernel(
     m, r, c = wp.tid()
     g = grad_out[m, r, c]
     zero = type(tau_line)(0.0)
-    if g == zero:
+    if g == zero or is_polygon[m] < 0:
         return
     pr = type(tau_line)(float(r) + 0.5)
     pc = type(tau_line)(float(c) + 0.5)
@@ -240,7 +245,7 @@ class _SoftRasterFn(torch.autograd.Function):
         return grad_points, None, None, None, None, None
 
 
-def _check_inputs(points, is_polygon, shape, tau_line, tau_polygon) -> tuple[int, int]:
+def _check_inputs(points, is_polygon, shape, tau_line, tau_polygon, active=None) -> tuple[int, int]:
     if not isinstance(points, torch.Tensor):
         raise TypeError(f"points must be a torch.Tensor, got {type(points).__name__}")
     if points.dtype not in (torch.float32, torch.float64):
@@ -254,6 +259,11 @@ def _check_inputs(points, is_polygon, shape, tau_line, tau_polygon) -> tuple[int
         raise ValueError(f"is_polygon must have shape ({points.shape[0]},), got {tuple(is_polygon.shape)}")
     if is_polygon.device != points.device:
         raise ValueError(f"is_polygon must be on points' device {points.device}, got {is_polygon.device}")
+    if active is not None:
+        if not isinstance(active, torch.Tensor) or active.dtype != torch.bool or active.shape != is_polygon.shape:
+            raise ValueError(f"active must be a bool tensor of shape ({points.shape[0]},)")
+        if active.device != points.device:
+            raise ValueError(f"active must be on points' device {points.device}, got {active.device}")
     if len(shape) != 2 or any(int(s) != s or s < 1 for s in shape):
         raise ValueError(f"shape must be (H, W) positive integers, got {tuple(shape)}")
     for name, tau in (("tau_line", tau_line), ("tau_polygon", tau_polygon)):
@@ -268,15 +278,18 @@ def soft_raster(
     shape: tuple[int, int],
     tau_line: float = 2.0,
     tau_polygon: float = 4.0,
+    active: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Soft rasters (M, H, W) of M elements (M, L, 2) in (row, col) pixel coordinates.
 
-    Differentiable in `points` (hand-written backward); runs on points' device.
+    Differentiable in `points` (hand-written backward); runs on points' device. active (M,)
+    bool: elements left out render as zeros (and get zero gradient); None: all.
     """
-    height, width = _check_inputs(points, is_polygon, shape, tau_line, tau_polygon)
-    return _SoftRasterFn.apply(
-        points.contiguous(), is_polygon.to(torch.int32).contiguous(), height, width, float(tau_line), float(tau_polygon)
-    )
+    height, width = _check_inputs(points, is_polygon, shape, tau_line, tau_polygon, active)
+    mode = is_polygon.to(torch.int32)
+    if active is not None:
+        mode = torch.where(active, mode, torch.full_like(mode, -1))
+    return _SoftRasterFn.apply(points.contiguous(), mode.contiguous(), height, width, float(tau_line), float(tau_polygon))
 
 
 def _soft_raster(
@@ -285,9 +298,10 @@ def _soft_raster(
     shape: tuple[int, int],
     tau_line: float = 2.0,
     tau_polygon: float = 4.0,
+    active: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Pure-torch twin of `soft_raster` (same values and gradients; memory O(M H W L))."""
-    height, width = _check_inputs(points, is_polygon, shape, tau_line, tau_polygon)
+    height, width = _check_inputs(points, is_polygon, shape, tau_line, tau_polygon, active)
     m, n, _ = points.shape
     dt, dev = points.dtype, points.device
     rr, cc = torch.meshgrid(
@@ -316,4 +330,6 @@ def _soft_raster(
     line = torch.exp(-dmin / tau_line)
     poly = torch.sigmoid(torch.where(inside, dmin, -dmin) / tau_polygon)
     out = torch.where(is_polygon[:, None], poly, line)
+    if active is not None:
+        out = out * active[:, None].to(dt)
     return out.reshape(m, height, width)

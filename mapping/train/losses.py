@@ -25,7 +25,6 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -34,16 +33,53 @@ from mapping.geometry import permutations_torch
 from mapping.model.model import MapOutputs
 from mapping.train.config import LossConfig
 from mapping.train.dataset import Batch
-from mapping.train.losses_raster import rendered_dice_loss
-from mapping.train.assign.matching import Matching
+from mapping.train.assign.matching import Matching, Matchings
+from mapping.train.losses_raster import masked_dice_loss, render_elements
 
 _EXTENT = (BEV.x_range[1] - BEV.x_range[0], BEV.y_range[1] - BEV.y_range[0])  # metres per unit of (u, v)
 
 
 @dataclass(frozen=True)
+class LayerLosses:
+    """The map losses of one decoder layer, weighted (scalars)."""
+
+    cls: torch.Tensor
+    pts: torch.Tensor
+    dir: torch.Tensor | None  # None: train.loss.dir_weight = 0
+    dice: torch.Tensor | None  # None: train.loss.dice_weight = 0
+
+    def named(self) -> dict[str, torch.Tensor]:
+        out = {"cls": self.cls, "pts": self.pts, "dir": self.dir, "dice": self.dice}
+        return {k: v for k, v in out.items() if v is not None}
+
+
+@dataclass(frozen=True)
 class Losses:
-    total: torch.Tensor  # scalar, differentiable
-    terms: dict[str, torch.Tensor]  # weighted scalars by name ("d{k}.cls", "cls", "bev_seg", ...), detached
+    """Every training loss of a step, weighted; `total` is their sum (differentiable)."""
+
+    total: torch.Tensor  # scalar
+    layers: tuple[LayerLosses, ...]  # per decoder layer
+    bev_seg: torch.Tensor | None  # None: the term is off (weight 0)
+    pv_seg: torch.Tensor | None
+    depth: torch.Tensor | None
+
+    @property
+    def terms(self) -> dict[str, torch.Tensor]:
+        """Detached scalars by log name: loss, each layer's terms as d<k>.<name>, the last layer's also
+        under their bare names (cls, pts, ...), and bev_seg / pv_seg / depth (the report's and TensorBoard's keys)."""
+        out = {"loss": self.total.detach()}
+        for k, layer in enumerate(self.layers):
+            out.update({f"d{k}.{name}": v.detach() for name, v in layer.named().items()})
+        if self.layers:
+            out.update({name: v.detach() for name, v in self.layers[-1].named().items()})
+        aux = {"bev_seg": self.bev_seg, "pv_seg": self.pv_seg, "depth": self.depth}
+        out.update({k: v.detach() for k, v in aux.items() if v is not None})
+        return out
+
+    def stacked(self) -> tuple[tuple[str, ...], torch.Tensor]:
+        """terms as (names, one detached 1-D tensor): a training loop sums these on the device, no host sync."""
+        terms = self.terms
+        return tuple(terms), torch.stack([v.float() for v in terms.values()])
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
@@ -111,136 +147,138 @@ def _resized_mask(mask: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
 
 
 class MapCriterion:
-    """All training losses; `reduce_mean` averages N_pos over processes (None: single process)."""
+    """All training losses; `reduce_mean` averages N_pos over processes (None: single process).
+
+    Matchings come as tensors (mapping.train.assign.matching.Matchings) and every term is
+    computed with static shapes over all predictions (masked where unmatched), so a step
+    needs no host synchronisation; [layer][sample] lists of host Matching records (tests)
+    are converted first.
+    """
 
     def __init__(self, cfg: LossConfig, reduce_mean: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.cfg = cfg
         self.reduce_mean = reduce_mean
 
-    def __call__(self, outputs: MapOutputs, batch: Batch, matchings: Sequence[Sequence[Matching]]) -> Losses:
+    def __call__(self, outputs: MapOutputs, batch: Batch, matchings: Matchings | Sequence[Sequence[Matching]]) -> Losses:
         if len(matchings) != outputs.num_layers:
             layers, got = outputs.num_layers, len(matchings)
             raise ValueError(f"matchings must have one entry per decoder layer ({layers}), got {got}")
+        if not isinstance(matchings, Matchings):
+            slots = max([len(js) for row in matchings for m in row for js in m.result.o2m] + [0])
+            matchings = Matchings.from_results(matchings, batch.label_classes.shape[1], slots, outputs.points.device)
         c = self.cfg
-        terms: dict[str, torch.Tensor] = {}
-        positives = []
-        label_classes = batch.label_classes.cpu().numpy()  # once, not once per layer (a device sync)
-        for layer, layer_matchings in enumerate(matchings):
-            layer_terms, layer_positives = self._map_losses(outputs, layer, batch, label_classes, layer_matchings)
-            positives.append(layer_positives)
-            for name, value in layer_terms.items():
-                terms[f"d{layer}.{name}"] = value
-        if c.dice_weight > 0:
-            dice = self._dice(outputs, batch, positives)
-            for layer, (_, _, _, num_pos) in enumerate(positives):
-                terms[f"d{layer}.dice"] = c.dice_weight * dice[layer] / num_pos
-        last = outputs.num_layers - 1
-        for name in [k.split(".", 1)[1] for k in terms if k.startswith(f"d{last}.")]:
-            terms[name] = terms[f"d{last}.{name}"]
+        num_pos = self._num_pos(matchings.first >= 0)
+        layers = self._map_losses(outputs, batch, matchings, num_pos)
         bev_valid = batch.bev_seg_valid if c.bev_masked else torch.ones_like(batch.bev_seg_valid)
+        bev = pv = depth = None
         if c.bev_weight > 0:
-            bev = masked_bce(outputs.bev_seg.float(), batch.bev_seg, bev_valid, c.bev_pos_weight)
-            terms["bev_seg"] = c.bev_weight * bev
+            bev = c.bev_weight * masked_bce(outputs.bev_seg.float(), batch.bev_seg, bev_valid, c.bev_pos_weight)
         if c.pv_weight > 0:
-            pv = masked_bce(outputs.pv_seg.float(), batch.pv_seg, batch.pv_valid, c.pv_pos_weight)
-            terms["pv_seg"] = c.pv_weight * pv
+            pv = c.pv_weight * masked_bce(outputs.pv_seg.float(), batch.pv_seg, batch.pv_valid, c.pv_pos_weight)
         if c.depth_weight > 0:
-            terms["depth"] = c.depth_weight * depth_loss(outputs.depth_logits.float(), batch.depth)
-        summed = [v for k, v in terms.items() if k.startswith("d") and "." in k] + [
-            terms[k] for k in ("bev_seg", "pv_seg", "depth") if k in terms
-        ]
-        total = torch.stack(summed).sum()
-        return Losses(total, {"loss": total.detach(), **{k: v.detach() for k, v in terms.items()}})
+            depth = c.depth_weight * depth_loss(outputs.depth_logits.float(), batch.depth)
+        summed = [v for layer in layers for v in layer.named().values()] + [v for v in (bev, pv, depth) if v is not None]
+        return Losses(torch.stack(summed).sum(), tuple(layers), bev, pv, depth)
 
-    def _num_pos(self, count: int, like: torch.Tensor) -> torch.Tensor:
-        n = like.new_tensor(float(count))
+    def _num_pos(self, matched: torch.Tensor) -> torch.Tensor:
+        """(layers,) matched predictions of each layer over the batch (averaged over processes), >= 1."""
+        n = matched.flatten(1).sum(1).float()
         if self.reduce_mean is not None:
             n = self.reduce_mean(n)
         return n.clamp(min=1.0)
 
-    def _map_losses(
-        self, outputs: MapOutputs, layer: int, batch: Batch, label_classes: np.ndarray, matchings: Sequence[Matching]
-    ) -> tuple[dict[str, torch.Tensor], tuple]:
-        """One layer's focal / point / direction terms, and its positives (sample, query and
-        label group of every matched query, N_pos) for the Dice pass over all layers."""
+    def _map_losses(self, outputs: MapOutputs, batch: Batch, m: Matchings, num_pos: torch.Tensor) -> list[LayerLosses]:
+        """Focal, point, direction (and Dice) terms of every layer at once: (layers, B, Q) masks, no indexing by
+        host lists."""
         c = self.cfg
-        logits = outputs.cls_logits[layer].float()  # (B, Q, C)
-        points = outputs.points[layer].float()  # (B, Q, L, 2)
-        bsz, q, _ = logits.shape
-        dev = logits.device
-        cls_weight = np.ones((bsz, q), np.float32)
-        o2o_b, o2o_i, o2o_j, pos_b, pos_i, pos_c = [], [], [], [], [], []
-        groups: list[tuple[int, ...]] = []  # labels of each positive, parallel to pos_b / pos_i
-        for b, m in enumerate(matchings):
-            for i, group in enumerate(m.result.label_groups()):
-                if group:
-                    pos_b.append(b), pos_i.append(i), pos_c.append(int(label_classes[b, group[0]]))
-                    groups.append(group)
-            o2o = m.result.o2o
-            matched = np.flatnonzero(o2o >= 0)
-            o2o_b += [b] * len(matched)
-            o2o_i += matched.tolist()
-            o2o_j += o2o[matched].tolist()
-            if c.cls_exclude_masked:
-                cls_weight[b, m.fully_masked & (o2o < 0)] = 0.0
-        index = (pos_b, pos_i, pos_c, o2o_b, o2o_i, o2o_j)
-        pb, pi, pc, ob, oi, oj = (torch.tensor(v, dtype=torch.long, device=dev) for v in index)
-        cls_target = torch.zeros_like(logits)
-        cls_target[pb, pi, pc] = 1.0
-        num_pos = self._num_pos(len(pos_b), logits)
-        out = {}
-        focal = sigmoid_focal_loss(logits, cls_target, c.focal_alpha, c.focal_gamma)
-        weight = torch.from_numpy(cls_weight).to(dev)[..., None]
-        out["cls"] = c.cls_weight * (focal * weight).sum() / num_pos
-        pred = points[ob, oi]
-        target = batch.label_points[ob, oj].float()
-        closed = torch.isin(batch.label_classes[ob, oj], torch.tensor(sorted(POLYGON_CLASSES), device=dev))
-        if len(o2o_b):
-            l1, perm = best_permutation(pred, target, closed)
+        logits = outputs.cls_logits.float()  # (layers, B, Q, C)
+        points = outputs.points.float()  # (layers, B, Q, L, 2)
+        layers, bsz, q, ncls = logits.shape
+        n = points.shape[3]
+        g = batch.label_classes.shape[1]
+        first, o2o = m.first, m.o2o
+        matched, one = first >= 0, o2o >= 0
+        classes = batch.label_classes[None].expand(layers, -1, -1)  # (layers, B, G)
+        cls_of = torch.gather(classes, 2, first.clamp(min=0)) if g else torch.zeros_like(first)
+        target = F.one_hot(cls_of.clamp(min=0), ncls).to(logits.dtype) * matched[..., None]
+        weight = torch.ones_like(matched, dtype=logits.dtype)
+        if c.cls_exclude_masked:
+            weight = weight * ~(m.fully_masked & ~one)
+        focal = sigmoid_focal_loss(logits, target, c.focal_alpha, c.focal_gamma) * weight[..., None]
+        cls = c.cls_weight * focal.flatten(1).sum(1) / num_pos
+        flat_pts = points.reshape(-1, n, 2)
+        if g:
+            label_pts = batch.label_points.float()[None].expand(layers, -1, -1, -1, -1)
+            at = o2o.clamp(min=0)[..., None, None].expand(-1, -1, -1, n, 2)
+            tgt = torch.gather(label_pts, 2, at).reshape(-1, n, 2)
+            closed = torch.isin(torch.gather(classes, 2, o2o.clamp(min=0)), _polygon_ids(logits.device)).reshape(-1)
+            l1, perm = best_permutation(flat_pts, tgt, closed)
         else:
-            l1, perm = pred.new_zeros(0), target
-        out["pts"] = c.pts_weight * l1.sum() / num_pos
+            l1, perm = flat_pts.new_zeros(flat_pts.shape[0]), flat_pts
+        on = one.reshape(-1)
+        pts = c.pts_weight * torch.where(on, l1, 0.0).view(layers, -1).sum(1) / num_pos
+        pts = pts + 0.0 * points.sum()  # keep the point branch in the graph without any match (DDP)
+        d = None
         if c.dir_weight > 0:
             if c.dir_mode == "target":
-                d = direction_loss_target(pred, perm) if len(o2o_b) else pred.new_zeros(0)
+                d = torch.where(on, direction_loss_target(flat_pts, perm), 0.0)
             else:
-                d = direction_loss_self(points[pb, pi])
-            out["dir"] = c.dir_weight * d.sum() / num_pos
-        # keep the point branch in the graph without any match (DDP expects every output used)
-        out["pts"] = out["pts"] + 0.0 * points.sum()
-        return out, (pos_b, pos_i, groups, num_pos)
+                d = torch.where(matched.reshape(-1), direction_loss_self(flat_pts), 0.0)
+            d = c.dir_weight * d.view(layers, -1).sum(1) / num_pos
+        dice = self._dice(outputs, batch, m) * c.dice_weight / num_pos if c.dice_weight > 0 else None
+        return [LayerLosses(cls[k], pts[k], None if d is None else d[k], None if dice is None else dice[k])
+                for k in range(layers)]  # fmt: skip
 
-    def _dice(self, outputs: MapOutputs, batch: Batch, positives: Sequence[tuple]) -> torch.Tensor:
-        """(layers,) summed masked Dice of every layer's matched queries against the union of
-        their labels. All layers and samples go through one pass: one raster launch for the
-        matched predictions, one for the labels (rendered once, not once per layer), one
-        union and one Dice reduction: a fixed handful of host-device round trips (index
-        uploads, the raster's input check) instead of a dozen per (layer, sample).
+    def _dice(self, outputs: MapOutputs, batch: Batch, m: Matchings) -> torch.Tensor:
+        """(layers,) summed masked Dice of every layer's matched queries against the union of their labels.
 
-        Label rows are the padded (B * G) label tensor's: collate pads each sample's labels
-        at the end, so label j of batch.labels(b) is row b * G + j (the padding rows are
-        rendered too, and never referenced)."""
+        All layers and samples in one pass with static shapes: the matched queries are packed
+        (cumulative counts, no nonzero) into a buffer of L B min(Q, G) rows, an upper bound
+        because every label goes to one query per (layer, sample); the rows past the count are
+        switched off in the raster (no work, no gradient). The labels (the padded B G rows of
+        the batch) are rendered once; each matched query's target is the max over its labels
+        (scatter_reduce over the (query, label) pairs, at most L B G of them)."""
         c = self.cfg
-        num_labels = batch.label_classes.shape[1]
-        rows_layer, rows_b, rows_i, groups = [], [], [], []
-        for layer, (pos_b, pos_i, layer_groups, _) in enumerate(positives):
-            for b, i, group in zip(pos_b, pos_i, layer_groups):
-                rows_layer.append(layer), rows_b.append(b), rows_i.append(i)
-                groups.append(tuple(b * num_labels + j for j in group))
         points = outputs.points
-        per_layer = points.new_zeros(outputs.num_layers, dtype=torch.float32)
-        if not groups:
-            return per_layer
+        layers, bsz, q, n = points.shape[:4]
+        g = batch.label_classes.shape[1]
         dev = points.device
-        li, bi, qi = (torch.tensor(v, dtype=torch.long, device=dev) for v in (rows_layer, rows_b, rows_i))
-        classes = batch.label_classes.reshape(-1)
-        polygon_ids = torch.tensor(sorted(POLYGON_CLASSES), device=classes.device)
+        if g == 0:
+            return points.new_zeros(layers, dtype=torch.float32)
+        matched = (m.first >= 0).reshape(-1)
+        rows = layers * bsz * min(q, g)
+        rank = torch.cumsum(matched, 0) - 1
+        flat = torch.arange(matched.shape[0], device=dev)
+        pos = torch.zeros(rows + 1, dtype=torch.long, device=dev).scatter_(0, torch.where(matched, rank, rows), flat)[:-1]
+        live = torch.arange(rows, device=dev) < matched.sum()
+        classes = batch.label_classes.reshape(-1)  # (B G)
+        is_poly = torch.isin(classes, _polygon_ids(dev))
+        first_row = (pos // q % bsz) * g + m.first.reshape(-1)[pos].clamp(min=0)  # label row of each packed query
+        pred_r = render_elements(points.reshape(-1, n, 2)[pos].float(), is_poly[first_row], c.dice_shape, c.tau_line,
+                                 c.tau_polygon, active=live)  # fmt: skip
+        with torch.no_grad():
+            label_r = render_elements(batch.label_points.reshape(-1, n, 2).float(), is_poly, c.dice_shape, c.tau_line,
+                                      c.tau_polygon, active=classes >= 0).flatten(1)  # fmt: skip
+            pairs = m.assigned.reshape(-1)  # (layers B Q G) as (query, label)
+            n_pairs = layers * bsz * g
+            slot = torch.where(pairs, torch.cumsum(pairs, 0) - 1, n_pairs)
+            index = torch.arange(pairs.shape[0], device=dev)
+            pair = torch.full((n_pairs + 1,), -1, dtype=torch.long, device=dev).scatter_(0, slot, index)[:-1]
+            ok = pair >= 0
+            query, label = pair.clamp(min=0) // g, pair.clamp(min=0) % g
+            where = torch.where(ok, rank[query], rows)  # packed row of each pair's query
+            src = label_r[(query // q % bsz) * g + label] * ok[:, None]
+            target = label_r.new_zeros((rows + 1, label_r.shape[1]))
+            target.scatter_reduce_(0, where[:, None].expand_as(src), src, "amax", include_self=True)
+            target = target[:-1].view(rows, *c.dice_shape)
+        b_of = pos // q % bsz
         if c.dice_masked:
-            observed = _resized_mask(batch.bev_mask, c.dice_shape)[bi]
+            observed = _resized_mask(batch.bev_mask, c.dice_shape)[b_of]
         else:  # naive training: the label's unobserved cells count as empty
             observed = points.new_ones(c.dice_shape, dtype=torch.float32)
-        loss = rendered_dice_loss(
-            points[li, bi, qi].float(), batch.label_points.reshape(-1, *batch.label_points.shape[2:]).float(),
-            torch.isin(classes, polygon_ids), groups, observed, c.dice_shape, c.tau_line, c.tau_polygon,
-        )  # fmt: skip
-        return per_layer.index_add(0, li, loss)
+        loss = torch.where(live, masked_dice_loss(pred_r, target, observed), 0.0)
+        return loss.new_zeros(layers).index_add(0, pos // (bsz * q), loss)
+
+
+def _polygon_ids(device) -> torch.Tensor:
+    return torch.tensor(sorted(POLYGON_CLASSES), device=device)

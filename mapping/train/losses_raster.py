@@ -30,10 +30,16 @@ def normalized_to_pixels(uv: torch.Tensor, shape: tuple[int, int]) -> torch.Tens
 
 
 def render_elements(
-    uv: torch.Tensor, is_polygon: torch.Tensor, shape: tuple[int, int], tau_line: float = 2.0, tau_polygon: float = 4.0
+    uv: torch.Tensor,
+    is_polygon: torch.Tensor,
+    shape: tuple[int, int],
+    tau_line: float = 2.0,
+    tau_polygon: float = 4.0,
+    active: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Soft rasters (M, H, W) of M elements (M, L, 2) in normalised coordinates (differentiable)."""
-    return soft_raster(normalized_to_pixels(uv, shape), is_polygon, shape, tau_line, tau_polygon)
+    """Soft rasters (M, H, W) of M elements (M, L, 2) in normalised coordinates (differentiable);
+    elements not `active` (M,) render as zeros."""
+    return soft_raster(normalized_to_pixels(uv, shape), is_polygon, shape, tau_line, tau_polygon, active)
 
 
 def union_rasters(rasters: torch.Tensor, groups: Sequence[Sequence[int]]) -> torch.Tensor:

@@ -190,7 +190,7 @@ def build_trainer(
             len(val_set) if val_set is not None else 0, dev, ctx.world_size,
         )  # fmt: skip
     return Trainer(
-        model, train_set, train, make_assigner(assign_cfg),
+        model, train_set, train, make_assigner(assign_cfg, dev),
         device=dev, val_set=val_set, val_masks=masks, ctx=ctx, seed=seed, config=config,
         val_gt=val_set.ground_truth() if data.centerlines and val_set is not None else None,
     )  # fmt: skip

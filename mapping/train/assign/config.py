@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 from mapping.configs import register_group
 from mapping.conventions import DICE_COST_SHAPE
 
+SOLVERS = ("auto", "batched", "host")
+
 
 def _tuple(obj: object, name: str) -> None:
     value = getattr(obj, name)
@@ -52,10 +54,18 @@ class AssignConfig:
     use_relaxation_bound: bool = True  # step 3 (exact); False: the whole program goes to CP-SAT
     enumeration_limit: int = 64  # step 4 by exact search up to this many Hungarian completions; 0: always CP-SAT
     deterministic_time_limit: float = 1.0  # CP-SAT deterministic seconds (reproducible)
-    # wall-clock limit of one assignment call (assign: one problem; assign_batch / an assigner: a training
-    # step's), from entry to return, CP-SAT and the fallback included; unsolved problems keep the best known
+    # wall-clock limit of one solve (assign: one problem; assign_batch / an assigner: a training step's programs,
+    # after their costs), from its start to its return, CP-SAT and the host fallback included; a problem not
+    # solved by then keeps the best solution known
     time_limit_s: float = 2.0
     num_threads: int = 4  # samples solved concurrently by assign_batch
+    # batched: every (sample, layer) problem of a step at once, on the predictions' device (assign.batched);
+    # host: one problem after another on the host (assign.hybrid), the reference path; auto: batched on
+    # CUDA, and on a CPU for the plain assignment, host for the mask-aware one there (faster on a CPU)
+    solver: str = "auto"
+    batched_subsets: int = 8  # batched: combinations of up to this many subsets that can beat the bound (2^n - 1)
+    # processes for the problems the batched solver leaves to the host path (exact search, CP-SAT); 0: this one
+    workers: int = 2
 
     def __post_init__(self) -> None:
         if not self.cost_scale > 0:
@@ -72,6 +82,12 @@ class AssignConfig:
             raise ValueError(f"assign.enumeration_limit must be >= 0, got {self.enumeration_limit}")
         if self.num_threads < 1:
             raise ValueError(f"assign.num_threads must be >= 1, got {self.num_threads}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"assign.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if not 0 <= self.batched_subsets <= 10:
+            raise ValueError(f"assign.batched_subsets must be in 0..10, got {self.batched_subsets}")
+        if self.workers < 0:
+            raise ValueError(f"assign.workers must be >= 0, got {self.workers}")
 
 
 register_group("assign", "mapping.train.assign:AssignConfig")

@@ -37,7 +37,7 @@ import torch
 from mapping.conventions import BEV, POLYGON_CLASSES, BevGrid
 from mapping.geometry import MaskSplit, permutations_torch
 from mapping.train.assign.config import CostConfig
-from mapping.train.assign.problem import AssignmentProblem
+from mapping.train.assign.problem import AssignmentProblem, ProblemBatch
 from mapping.train.losses_raster import render_elements
 
 
@@ -159,61 +159,186 @@ def element_costs(
     return cost
 
 
-def _check_batch(logits, points, sample, label_classes, label_points, sub_points, sub_source) -> None:
+def _check_batch(logits, points, sample, label_classes, label_points, split) -> None:
     if logits.ndim != 3 or points.ndim != 4 or points.shape[:2] != logits.shape[:2] or points.shape[3] != 2:
         raise ValueError(
             f"logits (P, Q, C) and points (P, Q, L, 2) expected, got {tuple(logits.shape)}, {tuple(points.shape)}"
         )
-    if len(sample) != points.shape[0]:
-        raise ValueError(f"sample must name one sample per problem ({points.shape[0]}), got {len(sample)}")
-    if len(label_classes) != len(label_points):
-        got = f"{len(label_classes)} and {len(label_points)}"
-        raise ValueError(f"label_classes and label_points must be per sample (as many entries), got {got}")
-    if len(sample) and not all(0 <= int(b) < len(label_classes) for b in sample):
-        raise ValueError(f"sample entries must lie in 0..{len(label_classes) - 1}, got {list(sample)}")
-    for b, (cls, pts) in enumerate(zip(label_classes, label_points)):
-        if cls.ndim != 1 or pts.shape != (cls.shape[0], points.shape[2], 2):
+    if sample.shape != (points.shape[0],):
+        raise ValueError(f"sample must name one sample per problem ({points.shape[0]}), got {tuple(sample.shape)}")
+    b, n = label_classes.shape[0], points.shape[2]
+    if label_classes.ndim != 2 or tuple(label_points.shape) != (b, label_classes.shape[1], n, 2):
+        raise ValueError(
+            f"label_classes (B, G) and label_points (B, G, {n}, 2) expected, "
+            f"got {tuple(label_classes.shape)}, {tuple(label_points.shape)}"
+        )
+    if split is not None:
+        m = points.shape[0] * points.shape[1]
+        if split.num_pieces.shape != (m,) or tuple(split.points.shape[1:]) != (n, 2):
             raise ValueError(
-                f"label_classes[{b}] (G,) and label_points[{b}] (G, {points.shape[2]}, 2) expected, "
-                f"got {tuple(cls.shape)}, {tuple(pts.shape)}"
+                f"split must cut the P Q = {m} predictions into ({n}, 2) pieces, got num_pieces "
+                f"{tuple(split.num_pieces.shape)} and points {tuple(split.points.shape)}"
             )
-    if (sub_points is None) != (sub_source is None):
-        raise ValueError("sub_points and sub_source go together (both None: one-to-one only)")
-    if sub_points is not None:
-        if sub_points.ndim != 3 or tuple(sub_points.shape[1:]) != (points.shape[2], 2):
-            raise ValueError(f"sub_points must be (S, {points.shape[2]}, 2), got {tuple(sub_points.shape)}")
-        if sub_source.shape != (sub_points.shape[0],):
-            raise ValueError(f"sub_source must be ({sub_points.shape[0]},), got {tuple(sub_source.shape)}")
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """Host-side bookkeeping of a batch of problems: where each one's rows are."""
-
-    counts: np.ndarray  # (P, Q) subsegments of each prediction
-    sub_lo: np.ndarray  # (P,) first subsegment row of each problem (rows are grouped by problem)
-    classes: list[np.ndarray]  # per sample (G_b,) int64 label classes
-    label_lo: np.ndarray  # (B + 1,) offsets of each sample's labels in the concatenation
+def _extent(grid: BevGrid, like: torch.Tensor) -> torch.Tensor:
+    return like.new_tensor([grid.x_range[1] - grid.x_range[0], grid.y_range[1] - grid.y_range[0]])
 
 
-def _layout(p: int, q: int, num_classes: int, sub_source, label_classes, dev: torch.device) -> _Layout:
-    """One device-to-host copy: the subsegments' owners and the label classes."""
-    parts = ([] if sub_source is None else [sub_source.to(dev).long()]) + [c.to(dev).long() for c in label_classes]
-    host = torch.cat(parts).cpu().numpy() if parts else np.zeros(0, np.int64)
-    s = 0 if sub_source is None else int(sub_source.shape[0])
-    source, rest = host[:s], host[s:]
-    if s and (source.min() < 0 or source.max() >= p * q or np.any(np.diff(source) < 0)):
-        raise ValueError(f"sub_source must be non-decreasing prediction indices in 0..{p * q - 1}")
-    if rest.size and (rest.min() < 0 or rest.max() >= num_classes):
-        raise ValueError(f"label_classes must lie in 0..{num_classes - 1}")
-    sizes = [int(c.shape[0]) for c in label_classes]
-    label_lo = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    counts = np.bincount(source, minlength=p * q).reshape(p, q)
-    sub_lo = np.concatenate([[0], np.cumsum(counts.sum(1))[:-1]]).astype(np.int64)
-    return _Layout(counts, sub_lo, [rest[label_lo[b] : label_lo[b + 1]] for b in range(len(sizes))], label_lo)
+def _slots(split: MaskSplit, p: int, q: int, k: int, dt: torch.dtype):
+    """The pieces of predictions with 2..k of them in k slots each: (P, Q, k, L, 2) points, (P, Q, k) filled,
+    and each piece's flat slot (P Q k = a dump slot for pieces outside the slots)."""
+    count = split.num_pieces.view(p, q)
+    src = split.source.long()
+    start = torch.cumsum(split.num_pieces, 0) - split.num_pieces
+    rank = torch.arange(src.shape[0], device=src.device) - start[src]
+    ok = ((count >= 2) & (count <= k)).view(-1)[src] & (rank < k)
+    where = torch.where(ok, src * k + rank, torch.full_like(src, p * q * k))
+    n = split.points.shape[1]
+    pts = split.points.new_zeros((p * q * k + 1, n, 2), dtype=dt).index_copy_(0, where, split.points.to(dt))
+    filled = (torch.arange(k, device=src.device) < count[..., None]) & ((count >= 2) & (count <= k))[..., None]
+    return pts[:-1].view(p, q, k, n, 2), filled, where
+
+
+def _overlap_by_piece(pieces: torch.Tensor, labels: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+    """(S, G) overlap_distance of each piece (S, L, 2) against its own labels (S, G, L, 2), metres."""
+    s, n, _ = pieces.shape
+    g = labels.shape[1]
+    scale = _extent(grid, pieces)
+    d = torch.cdist(pieces * scale, (labels * scale).reshape(s, g * n, 2)).view(s, n, g, n)
+    return torch.minimum(d.min(3).values.mean(1), d.min(1).values.mean(2))
+
+
+def _dice_by_problem(elems, labels, label_is_polygon) -> torch.Tensor:
+    """(P, E, G) Dice cost of rasters elems {False: (P, E, N) polyline, True: polygon} against labels (P, G, N),
+    each element rendered in the mode of the label it is compared to."""
+    lab2 = (labels * labels).sum(-1)[:, None, :]
+    by_mode = {}
+    for mode, e in elems.items():
+        num = 2 * torch.bmm(e, labels.transpose(1, 2))
+        by_mode[mode] = 1 - num / ((e * e).sum(-1)[..., None] + lab2 + 1e-4)  # dice_cost's eps
+    return torch.where(label_is_polygon[:, None, :], by_mode[True], by_mode[False])
 
 
 @torch.no_grad()
+def problem_batch(
+    logits: torch.Tensor,
+    points: torch.Tensor,
+    sample: torch.Tensor,
+    label_classes: torch.Tensor,
+    label_points: torch.Tensor,
+    split: MaskSplit | None,
+    cfg: CostConfig,
+    slots: int,
+    grid: BevGrid = BEV,
+) -> ProblemBatch:
+    """The costs of P (sample, decoder layer) problems as a ProblemBatch, on the predictions' device.
+
+    logits (P, Q, C), points (P, Q, L, 2): each problem's predictions; sample (P,) int64: the
+    sample whose labels problem p uses; label_classes (B, G) int64 (-1 = padding, labels
+    first) and label_points (B, G, L, 2): the labels of every sample (a Batch's); split: the
+    observed pieces of the P Q predictions (flattened p Q + i: split_by_mask over
+    points.reshape(P Q, L, 2)), or None (one-to-one only; no slots). Static shapes and no
+    host synchronisation: the soft rasters of every prediction (in both raster modes), of
+    the slot pieces (padding switched off) and of the labels come from one launch.
+    """
+    _check_batch(logits, points, sample, label_classes, label_points, split)
+    dev = points.device
+    dt = torch.float64 if points.dtype == torch.float64 else torch.float32
+    p, q, n = points.shape[:3]
+    k = slots if split is not None else 0
+    sample = sample.to(dev).long()
+    if label_classes.shape[1] == 0 or p == 0:  # no labels anywhere: empty cost matrices
+        z = torch.zeros((p, q, 0), dtype=torch.float64, device=dev)
+        count = split.num_pieces.view(p, q).long() if split is not None else torch.zeros((p, q), dtype=torch.long, device=dev)
+        cls = torch.zeros((p, 0), dtype=torch.long, device=dev)
+        return ProblemBatch(z, cls, count, z.new_zeros((p, q, k, 0)), z.new_zeros((p, q, k, 0)), logits.shape[-1])
+    with torch.autocast(dev.type, enabled=False):
+        classes = label_classes.to(dev).long()
+        valid_b = classes >= 0
+        poly_b = torch.isin(classes, torch.tensor(sorted(POLYGON_CLASSES), device=dev)) & valid_b
+        labels_b = label_points.to(device=dev, dtype=dt)
+        b, g = classes.shape
+        cls_p, poly_p = classes[sample], poly_b[sample]
+        gather_cls = cls_p.clamp(min=0)[:, None, :]
+        pts = points.to(dt)
+        focal = _focal_terms(logits.to(dt).reshape(p * q, -1), cfg).view(p, q, -1)
+        cls_cost = cfg.cls_weight * torch.gather(focal, 2, gather_cls.expand(p, q, g))  # (P, Q, G)
+        perms, perm_ok = permutations_torch(labels_b.reshape(b * g, n, 2), poly_b.reshape(-1))
+        kp = perms.shape[1]
+        perms = perms.reshape(b, g * kp, 2 * n)[sample]
+        perm_ok = perm_ok.view(b, g, kp)[sample]
+
+        def l1(e: torch.Tensor) -> torch.Tensor:  # (P, E, L, 2) -> (P, E, G)
+            d = torch.cdist(e.reshape(p, e.shape[1], 2 * n), perms, p=1).view(p, e.shape[1], g, kp)
+            return d.masked_fill(~perm_ok[:, None], float("inf")).min(-1).values
+
+        o2o = cls_cost + cfg.pts_weight * l1(pts)
+        if k:
+            slot_pts, filled, where = _slots(split, p, q, k, dt)
+            sub = cls_cost[:, :, None, :] + cfg.pts_weight * l1(slot_pts.reshape(p, q * k, n, 2)).view(p, q, k, g)
+            pieces = split.points.to(dt)
+            piece_sample = sample[split.source.long() // q]
+            dist = _overlap_by_piece(pieces, labels_b[piece_sample], grid) if len(pieces) else pieces.new_zeros((0, g))
+            dist = dist.new_full((p * q * k + 1, g), float("inf")).index_copy_(0, where, dist)[:-1]  # to the slots
+        else:
+            slot_pts = pts.new_zeros((p, q, 0, n, 2))
+            filled = torch.zeros((p, q, 0), dtype=torch.bool, device=dev)
+            sub, dist = pts.new_zeros((p, q, 0, g)), pts.new_zeros((p, q, 0, g))
+        if cfg.dice_weight > 0:
+            e_pred, e_slot = p * q, p * q * k
+            flat_slots = slot_pts.reshape(e_slot, n, 2)
+            on, slot_on = torch.ones(e_pred, dtype=torch.bool, device=dev), filled.reshape(-1)
+            rasters = render_elements(
+                torch.cat([pts.reshape(e_pred, n, 2)] * 2 + [flat_slots] * 2 + [labels_b.reshape(b * g, n, 2)]),
+                torch.cat([~on, on, torch.zeros_like(slot_on), torch.ones_like(slot_on), poly_b.reshape(-1)]),
+                cfg.dice_shape, cfg.tau_line, cfg.tau_polygon,
+                active=torch.cat([on, on, slot_on, slot_on, valid_b.reshape(-1)]),
+            ).flatten(1)  # both raster modes of every prediction and slot; padding switched off
+            cut = [e_pred, e_pred, e_slot, e_slot, b * g]
+            r_line, r_poly, s_line, s_poly, r_lab = rasters.split(cut)
+            lab = r_lab.view(b, g, -1)[sample]
+            o2o = o2o + cfg.dice_weight * _dice_by_problem(
+                {False: r_line.view(p, q, -1), True: r_poly.view(p, q, -1)}, lab, poly_p
+            )
+            if k:
+                d = _dice_by_problem({False: s_line.view(p, q * k, -1), True: s_poly.view(p, q * k, -1)}, lab, poly_p)
+                sub = sub + cfg.dice_weight * d.view(p, q, k, g)
+        valid_p = (cls_p >= 0)[:, None, :]
+        o2o = torch.where(valid_p, o2o, torch.zeros_like(o2o))
+        fill_g = filled[..., None] & valid_p[:, :, None, :]
+        sub = torch.where(fill_g, sub, torch.zeros_like(sub))
+        dist = torch.where(fill_g, dist.view(p, q, k, g) if k else dist, torch.full_like(sub, float("inf")))
+    count = split.num_pieces.view(p, q).long() if split is not None else torch.zeros((p, q), dtype=torch.long, device=dev)
+    return ProblemBatch(o2o.double(), cls_p, count, sub.double(), dist.double(), logits.shape[-1])
+
+
+def _focal_terms(logits: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
+    """(E, C) focal_class_cost of every element against every class."""
+    every_class = torch.arange(logits.shape[1], device=logits.device)
+    return focal_class_cost(logits, every_class, cfg.focal_alpha, cfg.focal_gamma)
+
+
+def pad_labels(
+    label_classes: Sequence[torch.Tensor], label_points: Sequence[torch.Tensor], num_points: int, like: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample (G_b,) classes and (G_b, L, 2) points -> (B, G) (-1 padded) and (B, G, L, 2), as collate pads."""
+    if len(label_classes) != len(label_points):
+        got = f"{len(label_classes)} and {len(label_points)}"
+        raise ValueError(f"label_classes and label_points must be per sample (as many entries), got {got}")
+    g = max([int(c.shape[0]) for c in label_classes] + [0])
+    classes = torch.full((len(label_classes), g), -1, dtype=torch.long, device=like.device)
+    points = like.new_zeros((len(label_classes), g, num_points, 2))
+    for b, (cls, pts) in enumerate(zip(label_classes, label_points)):
+        if cls.ndim != 1 or tuple(pts.shape) != (cls.shape[0], num_points, 2):
+            raise ValueError(
+                f"label_classes[{b}] (G,) and label_points[{b}] (G, {num_points}, 2) expected, "
+                f"got {tuple(cls.shape)}, {tuple(pts.shape)}"
+            )
+        classes[b, : cls.shape[0]], points[b, : cls.shape[0]] = cls.to(like.device), pts.to(like)
+    return classes, points
+
+
 def build_problems(
     logits: torch.Tensor,
     points: torch.Tensor,
@@ -224,117 +349,36 @@ def build_problems(
     sub_source: torch.Tensor | None,
     cfg: CostConfig,
     grid: BevGrid = BEV,
+    slots: int = 4,
 ) -> list[AssignmentProblem]:
-    """The AssignmentProblems of P (sample, decoder layer) pairs in one batched pass on the device.
-
-    logits (P, Q, C), points (P, Q, L, 2): the predictions of each problem; sample (P,): the
-    sample whose labels problem p uses; label_classes / label_points: per sample (G_b,) and
-    (G_b, L, 2); sub_points (S, L, 2) with sub_source (S,) = p Q + i, non-decreasing: the
-    subsegments of prediction i of problem p (mapping.geometry.split_by_mask over the P Q
-    predictions), or both None (one-to-one only). The costs of every problem come from
-    one soft-raster launch and a few launches per sample (each sample's predictions of
-    all layers against its labels), and reach the host in one copy.
-    """
-    _check_batch(logits, points, sample, label_classes, label_points, sub_points, sub_source)
-    dt = torch.float64 if points.dtype == torch.float64 else torch.float32
-    dev = points.device
-    p_count, q, n = points.shape[:3]
-    lay = _layout(p_count, q, logits.shape[2], sub_source, label_classes, dev)
-    used = set(int(b) for b in sample)
-    present = [b for b in range(len(label_classes)) if len(lay.classes[b]) > 0 and b in used]
-    rows, spans = _grouped_rows(sample, lay, q, present)
-    if len(rows) == 0:
-        return _unpack(np.zeros(0), sample, lay, q)
-    with torch.autocast(dev.type, enabled=False):
-        e_pred = p_count * q
-        subs = points.new_zeros((0, n, 2), dtype=dt) if sub_points is None else sub_points.to(device=dev, dtype=dt)
-        source = torch.zeros(0, dtype=torch.long, device=dev) if sub_source is None else sub_source.to(dev).long()
-        # one gather puts each sample's elements side by side: its costs are then views, not copies
-        index = torch.from_numpy(rows).to(dev)
-        elems = torch.cat([points.reshape(e_pred, n, 2).to(dt), subs])[index]
-        flat_logits = logits.reshape(e_pred, -1).to(dt)
-        focal = _focal_terms(torch.cat([flat_logits, flat_logits[source]])[index], cfg)  # (E, C)
-        host_parts = _sample_costs(elems, focal, spans, present, label_points, lay, cfg, grid)
-    flat = torch.cat(host_parts).double().cpu().numpy()  # one transfer
-    return _unpack(flat, sample, lay, q)
-
-
-def _focal_terms(logits: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
-    """(E, C) focal_class_cost of every element against every class."""
-    every_class = torch.arange(logits.shape[1], device=logits.device)
-    return focal_class_cost(logits, every_class, cfg.focal_alpha, cfg.focal_gamma)
-
-
-def _grouped_rows(sample, lay: _Layout, q: int, present: list[int]) -> tuple[np.ndarray, dict]:
-    """Rows into [P Q predictions | S subsegments], grouped by sample (each problem's Q predictions,
-    then its subsegments, problems in order), and per sample (lo, hi, subsegment positions in lo..hi)."""
-    e_pred = len(sample) * q
-    rows, spans, pos = [], {}, 0
-    for b in present:
-        lo, sub = pos, []
-        for p in (p for p, s in enumerate(sample) if s == b):
-            k = int(lay.counts[p].sum())
-            rows += [p * q + np.arange(q), e_pred + lay.sub_lo[p] + np.arange(k)]
-            sub.append(pos - lo + q + np.arange(k))
-            pos += q + k
-        spans[b] = (lo, pos, np.concatenate(sub))
-    return (np.concatenate(rows) if rows else np.zeros(0, np.int64)), spans
-
-
-def _sample_costs(elems, focal, spans, present, label_points, lay: _Layout, cfg, grid):
-    """Per sample with labels: the (rows, G_b) c_o2o of its problems' elements and (S_b, G_b) overlap distances."""
-    dev, dt = elems.device, elems.dtype
-    labels = torch.cat([label_points[b].to(device=dev, dtype=dt) for b in present])
-    classes_host = np.concatenate([lay.classes[b] for b in present])
-    classes = torch.from_numpy(classes_host).to(dev)
-    poly_host = np.isin(classes_host, sorted(POLYGON_CLASSES))
-    is_poly = torch.from_numpy(poly_host).to(dev)
-    perms, valid = permutations_torch(labels, is_poly)
-    if cfg.dice_weight > 0:
-        elem_r, label_r = _render(elems, _raster_modes(poly_host), labels, is_poly, cfg)
-    out, g_lo = [], 0
-    for b in present:
-        lo, hi, sub = spans[b]
-        ls = slice(g_lo, g_lo + len(lay.classes[b]))
-        g_lo = ls.stop
-        cost = cfg.cls_weight * focal[lo:hi][:, classes[ls]]
-        cost = cost + cfg.pts_weight * _point_l1(elems[lo:hi], perms[ls], valid[ls])
-        if cfg.dice_weight > 0:
-            modes = _raster_modes(poly_host[ls])
-            cost = cost + cfg.dice_weight * _dice({m: elem_r[m][lo:hi] for m in modes}, label_r[ls], is_poly[ls], modes)
-        sub_elems = elems[lo:hi][torch.from_numpy(sub).to(dev)]
-        out += [cost.flatten(), overlap_distance(sub_elems, labels[ls], grid).flatten()]
-    return out
-
-
-def _unpack(flat: np.ndarray, sample, lay: _Layout, q: int) -> list[AssignmentProblem]:
-    """Host matrices of every problem from the flat copy (the order _sample_costs wrote it in)."""
-    problems: list[AssignmentProblem | None] = [None] * len(sample)
-    pos = 0
-    for b in range(len(lay.classes)):
-        members = [p for p, s in enumerate(sample) if s == b]
-        if not members:
-            continue
-        g = len(lay.classes[b])
-        n_rows = sum(q + int(lay.counts[p].sum()) for p in members)
-        cost = flat[pos : pos + n_rows * g].reshape(n_rows, g) if g else np.zeros((n_rows, 0))
-        pos += n_rows * g
-        n_sub = n_rows - q * len(members)
-        dist = flat[pos : pos + n_sub * g].reshape(n_sub, g) if g else np.zeros((n_sub, 0))
-        pos += n_sub * g
-        r = d = 0
-        for p in members:
-            s = int(lay.counts[p].sum())
-            problems[p] = AssignmentProblem(
-                o2o_cost=cost[r : r + q],
-                label_classes=lay.classes[b].astype(np.int64),
-                sub_owner=np.repeat(np.arange(q), lay.counts[p]).astype(np.int64),
-                sub_cost=cost[r + q : r + q + s],
-                sub_distance=dist[d : d + s],
-            )
-            r, d = r + q + s, d + s
-    assert pos == flat.size
-    return problems
+    """problem_batch as host AssignmentProblems (ProblemBatch.to_problems): labels per sample, unpadded;
+    sub_points (S, L, 2) with sub_source (S,) = p Q + i, non-decreasing (the subsegments of
+    prediction i of problem p), or both None."""
+    if (sub_points is None) != (sub_source is None):
+        raise ValueError("sub_points and sub_source go together (both None: one-to-one only)")
+    if logits.ndim != 3 or points.ndim != 4:
+        raise ValueError(f"logits (P, Q, C) and points (P, Q, L, 2) expected, got {tuple(logits.shape)}, {tuple(points.shape)}")
+    p, q, n = points.shape[:3]
+    if len(sample) and not all(0 <= int(b) < len(label_classes) for b in sample):
+        raise ValueError(f"sample entries must lie in 0..{len(label_classes) - 1}, got {list(sample)}")
+    classes, lab_pts = pad_labels(label_classes, label_points, n, points)
+    valid = classes[classes >= 0]
+    if len(valid) and int(valid.max()) >= logits.shape[2]:
+        raise ValueError(f"label_classes must lie in 0..{logits.shape[2] - 1}")
+    split = None
+    if sub_points is not None:
+        if sub_points.ndim != 3 or tuple(sub_points.shape[1:]) != (n, 2):
+            raise ValueError(f"sub_points must be (S, {n}, 2), got {tuple(sub_points.shape)}")
+        if sub_source.shape != (sub_points.shape[0],):
+            raise ValueError(f"sub_source must be ({sub_points.shape[0]},), got {tuple(sub_source.shape)}")
+        source = sub_source.to(points.device).long()
+        if len(source) and (int(source.min()) < 0 or int(source.max()) >= p * q or bool((source.diff() < 0).any())):
+            raise ValueError(f"sub_source must be non-decreasing prediction indices in 0..{p * q - 1}")
+        pieces = torch.zeros(p * q, dtype=torch.long, device=points.device).index_add_(0, source, torch.ones_like(source))
+        closed = torch.zeros(len(source), dtype=torch.bool, device=points.device)
+        split = MaskSplit(sub_points.to(points), source, closed, pieces, pieces == 0)
+    index = torch.tensor([int(b) for b in sample], dtype=torch.long, device=points.device)
+    return problem_batch(logits, points, index, classes, lab_pts, split, cfg, slots, grid).to_problems()
 
 
 def build_problem(
@@ -361,6 +405,5 @@ def build_problem(
             raise ValueError(f"subsegments must split the {q} predictions, got {tuple(subsegments.num_pieces.shape)}")
     elif subsegments is not None and len(subsegments) != q:
         raise ValueError(f"subsegments must have one entry per prediction ({q}), got {len(subsegments)}")
-    subs, owner = stack_subsegments([] if subsegments is None else subsegments, n, points)
-    args = (logits[None], points[None], [0], [label_classes], [label_points], subs, owner, cfg, grid)
-    return build_problems(*args)[0]
+    subs, owner = (None, None) if subsegments is None else stack_subsegments(subsegments, n, points)
+    return build_problems(logits[None], points[None], [0], [label_classes], [label_points], subs, owner, cfg, grid)[0]

@@ -54,7 +54,7 @@ from mapping.train.assign.config import AssignConfig
 from mapping.train.assign.problem import AssignmentProblem
 from mapping.train.assign.program import Candidates, Deadline, Solution, SolveStatus
 
-__all__ = ["AssignmentResult", "SolveStatus", "assign", "assign_batch", "candidate_subsets"]
+__all__ = ["AssignmentResult", "SolveStatus", "assign", "assign_batch", "candidate_subsets", "objective"]
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,22 @@ def candidate_subsets(problem: AssignmentProblem, cfg: AssignConfig, sub: np.nda
         cfg.candidates_per_subsegment,
         cfg.max_label_distance_m,
     )
+
+
+def objective(problem: AssignmentProblem, result: AssignmentResult, cfg: AssignConfig) -> int:
+    """The integer program's objective of a result (scaled costs, candidates' local matchings, unassigned
+    penalties): what every exact solver of the program minimises, so equal optima compare equal."""
+    if problem.num_labels == 0:
+        return 0
+    scale = problem_scale(problem, cfg)
+    o2o, sub = lp.scaled(problem.o2o_cost, scale), lp.scaled(problem.sub_cost, scale)
+    cands = candidate_subsets(problem, cfg, sub) if cfg.mask_aware else Candidates.none()
+    _, starts = lp.subsegment_starts(problem)
+    total = lp.unassigned_penalty(o2o, cands, problem.num_labels) * len(result.unassigned)
+    total += sum(int(o2o[i, j]) for i, j in enumerate(result.o2o) if j >= 0)
+    total += sum(int(o2o[i, j]) for i, j in result.o2o_extra)
+    total += sum(int(sub[starts[i] + s, j]) for i, js in enumerate(result.o2m) for s, j in enumerate(js))
+    return int(total)
 
 
 def _result(problem: AssignmentProblem, sol: Solution, status: SolveStatus, cands: Candidates) -> AssignmentResult:
