@@ -201,3 +201,49 @@ def test_pv_targets_from_cached_segmentations(world, tmp_path):
     assert np.argwhere(item["pv_seg"][0, 1]).tolist() == [[2, 5]]  # the crosswalk pixel's cell, stride 8
     assert item["pv_seg"][:, 0].sum() == 0 and item["pv_seg"][:, 2].sum() == 0
     assert not item["pv_valid"][0, 0].any() and item["pv_valid"][0, 1:].all()  # rows 0-7 masked
+
+
+# ---------------------------------------------------------------- device data path
+
+
+def _trim(batch):
+    """Labels without padding columns past the batch's largest count (the loader pads to the batch's)."""
+    g = int((batch.label_classes >= 0).sum(1).max())
+    return batch.label_classes[:, :g], batch.label_points[:, :g]
+
+
+@pytest.mark.parametrize("photometric_prob", [0.0, 0.5, 1.0])
+def test_device_data_path_equals_the_loader_path(world, tmp_path, photometric_prob):
+    from mapping.train import ddp
+    from mapping.train.dataset import collate
+    from mapping.train.device_data import DeviceData
+
+    frames = keyframes(world, "train")
+    tokens = [k.sample.token for k in frames]
+    store = LabelStore.open(write_tiny_labels(tmp_path / "labels", tokens, [0.9, 0.6, 0.3, 0.5]))
+    cfg = DataConfig(targets="pseudo", label_store=str(store.root), pv_targets="labels",
+                     augment=AugmentConfig(photometric_prob=photometric_prob))  # fmt: skip
+    ds = MapDataset(world.root, frames, cfg, SPEC, label_store=store, seed=7)
+    loader, sampler = ddp.train_loader(ds, 3, ddp.DistContext(), 7, collate)
+    device = DeviceData(ds, 3, sampler, "cpu")
+    assert len(device) == len(loader) == 2
+    for epoch in (0, 1):
+        sampler.set_epoch(epoch)
+        ds.set_epoch(epoch)
+        for ref, got in zip(loader, device, strict=True):
+            assert got.tokens == ref.tokens
+            diff = (got.images - ref.images).abs()
+            assert float(diff.max()) <= 1.0 / 255 + 1e-6  # a pixel may round to the other uint8 level
+            assert float((diff > 1e-6).float().mean()) < 1e-3
+            for name in ("intrinsics", "cam_to_ego", "img_aug", "bev_seg", "bev_seg_valid", "bev_mask", "pv_seg",
+                         "pv_valid", "depth", "coverage"):  # fmt: skip
+                a, b = getattr(got, name), getattr(ref, name)
+                assert a.dtype == b.dtype and torch.equal(a, b), name
+            for a, b in zip(_trim(got), _trim(ref)):
+                assert torch.equal(a, b)
+            assert got.label_classes.shape[1] == 4  # padded to the set's largest count: static shapes
+    if photometric_prob > 0:  # the augmentation really ran, and differs between epochs
+        ds.set_epoch(0)
+        a = device.batch([0, 1, 2]).images
+        ds.set_epoch(1)
+        assert not torch.equal(a, device.batch([0, 1, 2]).images)

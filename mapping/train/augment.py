@@ -9,13 +9,18 @@ keeps one input size. Photometric part: mmdet's PhotoMetricDistortion as MapTR a
 it (brightness, contrast before or after saturation / hue, each with probability p).
 
 Label images go through `warp_labels` with the same img_aug (nearest neighbour; pixels
-from outside the original image get `fill`).
+from outside the original image get `fill`). The photometric part is a draw (Photometric,
+from the sample's generator) and its application: apply_photometric on the host, or
+apply_photometric_torch for a batch on the device (the device data path).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
+import torch
 
 from mapping.train.config import AugmentConfig
 
@@ -63,24 +68,109 @@ def warp_labels(labels: np.ndarray, img_aug: np.ndarray, size: tuple[int, int], 
     return cv2.warpAffine(labels, _cv2_matrix(img_aug), size, flags=cv2.INTER_NEAREST, borderValue=int(fill))
 
 
+@dataclass(frozen=True)
+class Photometric:
+    """One draw of mmdet's PhotoMetricDistortion (None: that step is skipped)."""
+
+    brightness: float | None  # added to 0..255 intensities
+    contrast: float | None  # intensity factor
+    contrast_first: bool  # contrast before (True) or after the saturation / hue steps
+    saturation: float | None  # HSV saturation factor
+    hue: float | None  # added to HSV hue, degrees
+
+    def as_row(self) -> list[float]:
+        """[brightness, contrast, contrast_first, saturation, hue] with NaN for a skipped step (the device twin's input)."""
+        nan = float("nan")
+        pick = lambda v: nan if v is None else float(v)  # noqa: E731
+        return [pick(self.brightness), pick(self.contrast), float(self.contrast_first), pick(self.saturation),
+                pick(self.hue)]  # fmt: skip
+
+
+def draw_photometric(cfg: AugmentConfig, rng: np.random.Generator) -> Photometric:
+    """The random choices of one image's photometric augmentation, in the order photometric has always drawn them."""
+    p = cfg.photometric_prob
+    brightness = rng.uniform(-cfg.brightness_delta, cfg.brightness_delta) if rng.random() < p else None
+    contrast_first = bool(rng.random() < 0.5)
+    contrast = rng.uniform(*cfg.contrast_range) if rng.random() < p else None
+    do_sat, do_hue = rng.random() < p, rng.random() < p
+    saturation = rng.uniform(*cfg.saturation_range) if do_sat else None
+    hue = rng.uniform(-cfg.hue_delta, cfg.hue_delta) if do_hue else None
+    return Photometric(brightness, contrast, contrast_first, saturation, hue)
+
+
+def apply_photometric(image: np.ndarray, draw: Photometric) -> np.ndarray:
+    """The photometric augmentation `draw` of an RGB uint8 image (OpenCV's float HSV); returns uint8."""
+    img = image.astype(np.float32)
+    if draw.brightness is not None:
+        img += draw.brightness
+    if draw.contrast_first and draw.contrast is not None:
+        img *= draw.contrast
+    if draw.saturation is not None or draw.hue is not None:
+        hsv = cv2.cvtColor(np.clip(img, 0, 255).astype(np.float32) / 255.0, cv2.COLOR_RGB2HSV)  # H in degrees
+        if draw.saturation is not None:
+            hsv[..., 1] = np.clip(hsv[..., 1] * draw.saturation, 0.0, 1.0)
+        if draw.hue is not None:
+            hsv[..., 0] = (hsv[..., 0] + draw.hue) % 360.0
+        img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
+    if not draw.contrast_first and draw.contrast is not None:
+        img *= draw.contrast
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
 def photometric(image: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
     """mmdet PhotoMetricDistortion on an RGB uint8 image; returns uint8."""
-    p = cfg.photometric_prob
-    img = image.astype(np.float32)
-    if rng.random() < p:
-        img += rng.uniform(-cfg.brightness_delta, cfg.brightness_delta)
-    contrast_first = rng.random() < 0.5
-    alpha = rng.uniform(*cfg.contrast_range) if rng.random() < p else None
-    if contrast_first and alpha is not None:
-        img *= alpha
-    do_sat, do_hue = rng.random() < p, rng.random() < p
-    if do_sat or do_hue:
-        hsv = cv2.cvtColor(np.clip(img, 0, 255).astype(np.float32) / 255.0, cv2.COLOR_RGB2HSV)  # H in degrees
-        if do_sat:
-            hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(*cfg.saturation_range), 0.0, 1.0)
-        if do_hue:
-            hsv[..., 0] = (hsv[..., 0] + rng.uniform(-cfg.hue_delta, cfg.hue_delta)) % 360.0
-        img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
-    if not contrast_first and alpha is not None:
-        img *= alpha
-    return np.clip(img, 0, 255).astype(np.uint8)
+    return apply_photometric(image, draw_photometric(cfg, rng))
+
+
+_F32 = torch.float32
+
+
+def _rgb_to_hsv(rgb: torch.Tensor) -> torch.Tensor:
+    """(..., 3) float RGB in [0, 1] -> (..., 3) HSV with H in degrees, as OpenCV's float RGB2HSV."""
+    r, g, b = rgb.unbind(-1)
+    v = torch.maximum(torch.maximum(r, g), b)
+    diff = v - torch.minimum(torch.minimum(r, g), b)
+    eps = torch.tensor(np.finfo(np.float32).eps, dtype=_F32, device=rgb.device)
+    s = diff / (v.abs() + eps)
+    k = torch.tensor(60.0, dtype=_F32, device=rgb.device) / (diff + eps)
+    h = torch.where(v == r, (g - b) * k, torch.where(v == g, (b - r) * k + 120.0, (r - g) * k + 240.0))
+    return torch.stack([torch.where(h < 0, h + 360.0, h), s, v], -1)
+
+
+def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
+    """(..., 3) HSV (H degrees) -> RGB in [0, 1], as OpenCV's float HSV2RGB."""
+    h, s, v = hsv.unbind(-1)
+    h6 = h * torch.tensor(6.0 / 360.0, dtype=_F32, device=hsv.device)
+    h6 = torch.remainder(h6, 6.0)
+    sector = torch.floor(h6)
+    f = h6 - sector
+    sector = sector.long().clamp(0, 5)
+    tab = torch.stack([v, v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))], -1)
+    # OpenCV's sector table gives (b, g, r) tab indices; RGB output takes them as (r, g, b) = [2], [1], [0]
+    order = torch.tensor([[1, 3, 0], [1, 0, 2], [3, 0, 1], [0, 2, 1], [0, 1, 3], [2, 1, 0]], device=hsv.device)
+    idx = order[sector].flip(-1)  # (..., 3) r, g, b
+    rgb = torch.gather(tab, -1, idx)
+    return torch.where((s == 0)[..., None], v[..., None].expand_as(rgb), rgb)
+
+
+def apply_photometric_torch(images: torch.Tensor, draws: torch.Tensor) -> torch.Tensor:
+    """The twin of apply_photometric on the device: images (M, H, W, 3) uint8, draws (M, 5) Photometric.as_row
+    rows -> (M, H, W, 3) uint8. Float32 in the same order of operations as the numpy path; equal up to
+    float rounding in the HSV conversion (a pixel may differ by 1 after the truncation to uint8)."""
+    img = images.to(_F32)
+    d = draws.to(device=images.device, dtype=_F32)[:, None, None, :]
+    bright, alpha, first, sat, hue = d.unbind(-1)
+    img = torch.where(torch.isnan(bright)[..., None], img, img + bright[..., None])
+    before = (first > 0.5) & ~torch.isnan(alpha)
+    img = torch.where(before[..., None], img * alpha[..., None], img)
+    do_hsv = ~torch.isnan(sat) | ~torch.isnan(hue)
+    if images.device.type != "cpu" or bool(do_hsv.any()):  # on a GPU always (no host sync); on a CPU when needed
+        hsv = _rgb_to_hsv(img.clamp(0, 255) / 255.0)
+        hh, ss, vv = hsv.unbind(-1)
+        ss = torch.where(torch.isnan(sat), ss, (ss * sat).clamp(0.0, 1.0))
+        hh = torch.where(torch.isnan(hue), hh, torch.remainder(hh + hue, 360.0))
+        rgb = _hsv_to_rgb(torch.stack([hh, ss, vv], -1)) * 255.0
+        img = torch.where(do_hsv[..., None], rgb, img)
+    after = (first <= 0.5) & ~torch.isnan(alpha)
+    img = torch.where(after[..., None], img * alpha[..., None], img)
+    return img.clamp(0, 255).to(torch.uint8)

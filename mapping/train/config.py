@@ -34,6 +34,8 @@ DIRECTION_MODES = ("target", "self")  # MapTR's cosine to the target's edges / M
 # data.label_store value: the store mapping.labels.pipeline builds (or has built) from the run's recon / segmenter /
 # post configs, single- or multi-trip by recon.multi_trip (mapping.train.run.pseudo_label_store)
 LABEL_STORE_AUTO = "auto"
+DATA_PATHS = ("auto", "loader", "device")
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune-no-cudagraphs")  # train.compile
 
 
 @dataclass(frozen=True)
@@ -173,6 +175,13 @@ class TrainConfig:
     extend_by_steps_of: Optional[str] = None
     eval_batch_size: int = 2
     eval_max_predictions: int = 50  # MapTR's top-k over query x class scores
+    # where batches come from (mapping.train.device_data): loader (DataLoader workers decode and augment on
+    # the host), device (the training set kept on the device, augmented there), auto: device on CUDA when the
+    # set fits in device_data_gb and its augmentation allows it, else loader
+    data_path: str = "auto"
+    device_data_gb: float = 8.0
+    cuda_graphs: bool = False  # the model's forward + backward replayed from CUDA graphs (mapping.train.accelerate)
+    compile: str = "off"  # torch.compile mode of the model: off | default | reduce-overhead | max-autotune-no-cudagraphs
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -187,6 +196,9 @@ class TrainConfig:
         _check(0 < self.warmup_ratio <= 1, f"train.warmup_ratio must be in (0, 1], got {self.warmup_ratio}")
         _check(0 <= self.min_lr_ratio <= 1, f"train.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
         _check(self.grad_clip >= 0, f"train.grad_clip must be >= 0, got {self.grad_clip}")
+        _check(self.data_path in DATA_PATHS, f"train.data_path must be one of {DATA_PATHS}, got {self.data_path!r}")
+        _check(self.device_data_gb > 0, f"train.device_data_gb must be > 0, got {self.device_data_gb}")
+        _check(self.compile in COMPILE_MODES, f"train.compile must be one of {COMPILE_MODES}, got {self.compile!r}")
 
 
 register_group("data", "mapping.train.config:DataConfig")

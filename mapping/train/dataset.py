@@ -130,16 +130,22 @@ class Batch:
         return self.label_classes[b][keep], self.label_points[b][keep]
 
 
-def collate(items: Sequence[dict[str, np.ndarray | str]]) -> Batch:
-    """Stack per-sample arrays (MapDataset items) into a Batch, padding labels to the largest G."""
-    if not items:
-        raise ValueError("collate needs at least one sample")
+def padded_labels(items: Sequence[dict[str, np.ndarray | str]]) -> tuple[np.ndarray, np.ndarray]:
+    """(B, G) int64 classes (-1 = padding) and (B, G, L, 2) points of MapDataset items, G their largest count."""
     g = max(len(it["label_classes"]) for it in items)
     classes = np.full((len(items), g), -1, np.int64)
     points = np.zeros((len(items), g, *items[0]["label_points"].shape[1:]), np.float32)
     for b, it in enumerate(items):
         n = len(it["label_classes"])
         classes[b, :n], points[b, :n] = it["label_classes"], it["label_points"]
+    return classes, points
+
+
+def collate(items: Sequence[dict[str, np.ndarray | str]]) -> Batch:
+    """Stack per-sample arrays (MapDataset items) into a Batch, padding labels to the largest G."""
+    if not items:
+        raise ValueError("collate needs at least one sample")
+    classes, points = padded_labels(items)
 
     def stack(key: str) -> torch.Tensor:
         return torch.from_numpy(np.stack([it[key] for it in items]))
@@ -248,9 +254,23 @@ class MapDataset(Dataset):
             fine = self.segmenter.segment(request)
         return remap_to_road(fine)
 
+    def photometric_draws(self, index: int) -> list[aug.Photometric] | None:
+        """The photometric augmentation __getitem__ draws for each camera of a sample this epoch (None:
+        none), for a static geometry (data.augment.resize_jitter 0): the device data path's input."""
+        rng = self._rng(index)
+        if rng is None:
+            return None
+        if self.cfg.augment.resize_jitter > 0:
+            raise ValueError("photometric_draws: the geometric augmentation draws first (data.augment.resize_jitter > 0)")
+        return [aug.draw_photometric(self.cfg.augment, rng) for _ in self.frames[index].sample.cameras]
+
     def __getitem__(self, index: int) -> dict[str, np.ndarray | str]:
+        return self.item(index, self._rng(index))
+
+    def item(self, index: int, rng: np.random.Generator | None) -> dict[str, np.ndarray | str]:
+        """Sample `index` augmented by draws from rng (None: not augmented)."""
         kf = self.frames[index]
-        s, cfg, spec, rng = kf.sample, self.cfg, self.spec, self._rng(index)
+        s, cfg, spec = kf.sample, self.cfg, self.spec
         vectors, mask, coverage = self.target(index)
         lidar = read_lidar(self.root / s.lidar, kf.lidar_to_ego) if (cfg.depth_targets and s.lidar) else None
         images, augs, pv, pv_valid, depth = [], [], [], [], []

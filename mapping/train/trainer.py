@@ -36,9 +36,10 @@ from torch.utils.data import DataLoader
 from mapping.data.io import atomic_write_bytes, atomic_write_json
 from mapping.eval.chamfer_ap import ChamferApResult, markdown_table
 from mapping.model.model import MapModel
-from mapping.train import ddp
+from mapping.train import accelerate, ddp
 from mapping.train.config import TrainConfig
 from mapping.train.dataset import Batch, MapDataset, collate
+from mapping.train.device_data import DeviceData, data_path
 from mapping.train.evaluation import evaluate, mean_ap_summary, predict
 from mapping.train.losses import Losses, MapCriterion
 from mapping.train.assign.matching import Assigner
@@ -47,8 +48,11 @@ from mapping.train.semisup import checkpoint_steps, flatten_config, load_pretrai
 log = logging.getLogger("mapping.train")
 
 
-def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW with two groups: the backbone at lr x backbone_lr_mult, everything else at lr."""
+def build_optimizer(model: nn.Module, cfg: TrainConfig, fused: bool = False) -> torch.optim.AdamW:
+    """AdamW with two groups: the backbone at lr x backbone_lr_mult, everything else at lr.
+
+    fused (CUDA): one kernel for the update, and GradScaler then skips inf / NaN steps on the device
+    instead of reading found_inf on the host (no synchronisation)."""
     backbone, rest = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
@@ -56,7 +60,7 @@ def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
     groups = [{"params": rest, "lr": cfg.lr, "name": "heads"}]
     if backbone:
         groups.append({"params": backbone, "lr": cfg.lr * cfg.backbone_lr_mult, "name": "backbone"})
-    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused or None)
 
 
 def lr_factor(step: int, total_steps: int, cfg: TrainConfig) -> float:
@@ -150,13 +154,16 @@ class Trainer:
         pin = device.type == "cuda"
         n = train_set.cfg.num_workers
         self.loader, self.sampler = ddp.train_loader(train_set, cfg.batch_size, ctx, seed, collate, n, pin)
+        if data_path(cfg, train_set, device) == "device":  # the same batches, built on the device
+            self.loader = DeviceData(train_set, cfg.batch_size, self.sampler, device)
+        self.forward = self._forward_fn(cfg, device)
         if cfg.extend_by_steps_of:  # an equal-total-steps control: the other run's steps as extra epochs
             extra = -(-checkpoint_steps(cfg.extend_by_steps_of) // max(len(self.loader), 1))
             cfg = self.cfg = replace(cfg, epochs=cfg.epochs + extra)
             if ctx.is_main:
                 log.info("%d more epochs (%d in all): the steps of %s (train.extend_by_steps_of)",
                          extra, cfg.epochs, cfg.extend_by_steps_of)  # fmt: skip
-        self.optimizer = build_optimizer(self.model, cfg)
+        self.optimizer = build_optimizer(self.model, cfg, fused=device.type == "cuda")
         self.total_steps = cfg.epochs * len(self.loader)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda step: lr_factor(step, self.total_steps, cfg)
@@ -181,18 +188,34 @@ class Trainer:
     def autocast(self):
         return torch.autocast("cuda", dtype=torch.float16) if self.amp else nullcontext()
 
+    def _forward_fn(self, cfg: TrainConfig, device: torch.device):
+        """The model call of a step: eager, compiled, or replayed from CUDA graphs (mapping.train.accelerate)."""
+        net = accelerate.compiled(self.net, cfg.compile)
+        if cfg.cuda_graphs and device.type == "cuda" and not self.ctx.distributed:
+            return accelerate.GraphedModel(net, cfg.batch_size, cfg.amp)
+        if cfg.cuda_graphs and self.ctx.is_main:
+            log.warning("train.cuda_graphs needs one CUDA process; training eagerly")
+        return net
+
     def train_step(self, batch: Batch) -> Losses:
+        """One optimiser step; on CUDA without host synchronisation (the plain assignment; the mask-aware one
+        reads one flag per problem), so the loop checks the losses for NaN / inf where it syncs anyway."""
         batch = batch.to(self.device, non_blocking=True)
         with self.autocast():
-            outputs = self.net(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
+            outputs = self.forward(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
         losses = self.criterion(outputs, batch, self.assigner(outputs, batch))
         self._optimise(losses)
         return losses
 
-    def _optimise(self, losses: Losses) -> None:
-        if not torch.isfinite(losses.total):
-            bad = [k for k, v in losses.terms.items() if not torch.isfinite(v)]
+    def _check_finite(self, names, values) -> None:
+        bad = [k for k, v in zip(names, values) if not math.isfinite(v)]
+        if bad:
             raise FloatingPointError(f"non-finite loss at step {self.state.step}: {bad}")
+
+    def _optimise(self, losses: Losses) -> None:
+        if self.device.type != "cuda":  # free on a CPU: check before stepping, as always
+            names, values = losses.stacked()
+            self._check_finite(names, values.tolist())
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(losses.total).backward()
         if self.cfg.grad_clip > 0:
@@ -214,7 +237,7 @@ class Trainer:
         self.sampler.set_epoch(epoch)
         self.train_set.set_epoch(epoch)
         skip = self.state.step - epoch * len(self.loader)
-        sums: dict[str, float] = {}
+        names, sums = (), None  # the terms summed on the device: read back at log steps and the epoch's end
         count = 0
         t_data = time.perf_counter()
         for i, batch in enumerate(self.loader):
@@ -225,17 +248,20 @@ class Trainer:
                 break
             t0 = time.perf_counter()
             losses = self.train_step(batch)
-            terms = {k: float(v) for k, v in losses.terms.items()}  # synchronises: the step time is complete
-            t1 = time.perf_counter()
+            names, values = losses.stacked()
+            sums = values if sums is None else sums + values
+            t1 = time.perf_counter()  # on CUDA the time to issue the step (the queue evens it out)
             self._data_times.append(t0 - t_data)
             self._step_times.append(t1 - t0)
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + v
             count += 1
             if self.ctx.is_main and self.state.step % self.cfg.log_every == 0:
+                terms = dict(zip(names, values.tolist()))  # synchronises
+                self._check_finite(names, terms.values())
                 self._log_step(terms, t1 - t0)
             t_data = time.perf_counter()
-        means = {k: v / max(count, 1) for k, v in sums.items()}
+        totals = sums.tolist() if sums is not None else []
+        self._check_finite(names, totals)
+        means = {k: v / max(count, 1) for k, v in zip(names, totals)}
         if self.ctx.distributed and means:
             keys = sorted(means)
             avg = ddp.reduce_mean(torch.tensor([means[k] for k in keys], device=self.device))
