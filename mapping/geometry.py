@@ -19,6 +19,7 @@ Conventions:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,7 +163,7 @@ def permutations(points, closed: bool) -> np.ndarray:
 def permutations_torch(points: torch.Tensor, closed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Batched permutations: (M, L, 2), closed (M,) -> (M, 2(L-1), L, 2) and a valid mask (M, 2(L-1)).
 
-    Closed rows must be stored closed (first == last), as resampled labels are: they get
+    Closed rows must be stored closed (first == last; checked on the CPU), as resampled labels are: they get
     all 2(L-1) shifts x directions; open rows get [itself, reversed] and padding copies
     of themselves marked invalid. Permutation 0 is the element itself.
     """
@@ -173,7 +174,9 @@ def permutations_torch(points: torch.Tensor, closed: torch.Tensor) -> tuple[torc
     if closed.shape != (m,):
         raise ValueError(f"closed must have shape ({m},), got {tuple(closed.shape)}")
     gap = (points[:, 0] - points[:, -1]).abs().amax(-1)
-    if bool((closed & (gap > _CLOSE_ATOL)).any()):
+    # checked on the CPU only: on a GPU reading the answer would stall the training step (labels are closed
+    # by construction there, mapping.train.targets)
+    if points.device.type == "cpu" and bool((closed & (gap > _CLOSE_ATOL)).any()):
         raise ValueError("closed rows of points must repeat their first point at the end (first == last)")
     n = length - 1
     dev = points.device
@@ -185,6 +188,13 @@ def permutations_torch(points: torch.Tensor, closed: torch.Tensor) -> tuple[torc
     perms = torch.gather(points[:, None].expand(-1, 2 * n, -1, -1), 2, idx[..., None].expand(-1, -1, -1, 2))
     valid = closed[:, None] | (torch.arange(2 * n, device=dev) < 2)[None]
     return perms, valid
+
+
+@functools.cache
+def polygon_class_ids(device: torch.device) -> torch.Tensor:
+    """The POLYGON_CLASSES ids as a tensor on `device`, made once (a new one per call would be a host-to-device
+    copy, which waits for the device)."""
+    return torch.tensor(sorted(POLYGON_CLASSES), device=device)
 
 
 # ----------------------------------------------------------------------------- cropping

@@ -163,6 +163,38 @@ def time_forward(
     return times
 
 
+def time_graph_forward(model: MapModel, inputs, device: torch.device, warmup: int, iters: int):
+    """Seconds per fp32 forward replayed from a CUDA graph (static inputs, inference mode) and the largest
+    difference of its outputs to the eager forward's; or the reason the capture failed."""
+    static = [x.clone() for x in inputs]
+    with torch.inference_mode():
+        eager = model(*static)
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):  # warm-up off the default stream, as torch.cuda.graphs asks
+            for _ in range(3):
+                model(*static)
+        torch.cuda.current_stream(device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.graph(graph):
+                out = model(*static)
+        except Exception as e:  # noqa: BLE001 (report why, the other numbers stand)
+            return None, f"{type(e).__name__}: {e}"
+        graph.replay()
+        _sync(device)
+        diff = max(float((a - b).abs().max()) for a, b in ((out.cls_logits, eager.cls_logits), (out.points, eager.points)))
+        times = []
+        for i in range(warmup + iters):
+            _sync(device)
+            t0 = time.perf_counter()
+            graph.replay()
+            _sync(device)
+            if i >= warmup:
+                times.append(time.perf_counter() - t0)
+    return times, diff
+
+
 def train_peak_mib(model: MapModel, inputs, device: torch.device) -> float:
     """Peak MiB of tensors during one training forward + backward (fp32), above what was allocated
     before; on CUDA after a warm-up pass (cuDNN autotuning of the backward convolutions)."""
@@ -340,6 +372,7 @@ def main() -> None:
     p.add_argument("--train-memory", action="store_true", help="also the peak of a training forward + backward")
     p.add_argument("--op", action="store_true", help="also time the LSS splat op alone, twin vs kernel")
     p.add_argument("--no-cudnn-benchmark", action="store_true", help="CUDA: cudnn.benchmark off (no autotuning)")
+    p.add_argument("--cuda-graph", action="store_true", help="CUDA: also the fp32 forward replayed from a CUDA graph")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     p.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. model.decoder.layers=3")
@@ -386,6 +419,15 @@ def main() -> None:
             if key in kern:
                 ratio += f", {label} {twin[key]:.0f} -> {kern[key]:.0f} MiB"
         print(ratio)
+    if args.cuda_graph and device.type == "cuda":
+        times, diff = time_graph_forward(model, inputs, device, args.warmup, args.iters)
+        if times is None:
+            print(f"CUDA graph forward: capture failed ({diff})")
+            results["cuda_graph"] = {"failed": diff}
+        else:
+            s = _summary(times, args.batch)
+            print(_line("fp32 forward, CUDA graph", s) + f"  (outputs vs eager: max |diff| {diff:.2e})")
+            results["cuda_graph"] = {**s, "max_abs_diff_vs_eager": diff}
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))

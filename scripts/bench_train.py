@@ -129,9 +129,9 @@ class PerProblemHungarian:
         ]  # fmt: skip
 
 
-def make_mode_assigner(mode: str, cfg: AssignConfig):
+def make_mode_assigner(mode: str, cfg: AssignConfig, device: torch.device):
     before = {"mask_aware_before": PerProblemAssigner, "plain_before": PerProblemHungarian}
-    return before[mode](cfg) if mode in before else make_assigner(cfg)
+    return before[mode](cfg) if mode in before else make_assigner(cfg, device)
 
 
 def load_preset(name: str, overrides: list[str]) -> ModelConfig:
@@ -215,9 +215,9 @@ class ModeStep:
     def __init__(self, model, mode: str, amp: bool):
         assign_cfg, loss_cfg = MODES[mode]
         self.model, self.amp = model, amp
-        self.assigner = make_mode_assigner(mode, assign_cfg)
+        self.assigner = make_mode_assigner(mode, assign_cfg, next(model.parameters()).device)
         self.criterion = CRITERIA.get(mode, MapCriterion)(loss_cfg)
-        self.opt = build_optimizer(model, TrainConfig())
+        self.opt = build_optimizer(model, TrainConfig(), fused=next(model.parameters()).device.type == "cuda")
         self.scaler = torch.amp.GradScaler("cuda", enabled=amp)
         self.phases: dict[str, list[float]] = {k: [] for k in PHASES}
 
@@ -263,7 +263,7 @@ def time_assigners(model, batch, modes, device, amp: bool, warmup: int, iters: i
     (so that other load on the machine hits them alike): median and min seconds."""
     with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16, enabled=amp):
         out = model(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
-    assigners = {m: make_mode_assigner(m, MODES[m][0]) for m in modes}
+    assigners = {m: make_mode_assigner(m, MODES[m][0], device) for m in modes}
     times: dict[str, list[float]] = {m: [] for m in modes}
     for it in range(warmup + iters):
         for m, assigner in assigners.items():

@@ -5,7 +5,7 @@
 #   bash scripts/gpu_session.sh extras    (with .gpu_extras/ = extras bundle + setup.sh)
 # Logs and JSON go to $OUT (default ./gpu_out); a short table is printed last.
 set -uo pipefail
-phase=${1:?usage: gpu_session.sh kernels|extras|recon|train|experiments}
+phase=${1:?usage: gpu_session.sh kernels|extras|recon|train|train_bench|experiments}
 OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
@@ -36,6 +36,79 @@ case $phase in
         --out "$OUT/bench_model.json"
     [ "${NOBENCH:-0}" = 1 ] && run bench_model_nobench timeout 120 python scripts/bench_model.py --preset r50 --device cuda --amp \
         --no-cudnn-benchmark --out "$OUT/bench_model_nobench.json"
+    ;;
+  train_bench)  # both bundles unpacked (right after a warp phase on the same machine): issue 16's training throughput
+    # Correctness on the device first (batched assignment = CP-SAT's optimum, device data path = loader path, no host
+    # sync in a plain step, graphed forward = eager), then the real loop (scripts/bench_train_loop.py) on a world
+    # simulated here (11 locations: ~330 training keyframes, so batches of 64 are mostly full), torch.compile in its
+    # own capped process, the R50 step (scripts/bench_train.py, 6 x 450 x 800) and R50 inference FPS (with a CUDA
+    # graph). DEVICE=cpu SMALL=1 runs the same phase with tiny sizes (its test on a CPU). One table is printed last.
+    [ -f .gpu_extras/setup.sh ] && source .gpu_extras/setup.sh
+    dev=${DEVICE:-cuda}
+    export PMT_DATA_ROOT=${DATA:-/tmp/d}
+    if [ "${SMALL:-0}" = 1 ]; then
+      world=(world=tiny); b=(2 2 2 2); r50hw=(--height 64 --width 128 --cameras 2); r50model=(--preset tiny --height 64 --width 128 --cameras 2)
+      steps=(--warmup 1 --steps 2 --chunk 1 --check-problems 20)
+    else
+      world=(world.locations.count=11 world.locations.val_count=1); b=(16 32 64 2); r50hw=(); r50model=(--preset r50)
+      steps=(--warmup 3 --steps 15 --chunk 5 --check-problems 300)
+    fi
+    run simulate timeout ${SIM_S:-150} python scripts/simulate.py device=$dev "${world[@]}"
+    wdir=$(ls -td "$PMT_DATA_ROOT"/worlds/*/ | head -n 1)
+    wname=$(basename "$wdir")
+    cfgs=(tiny:plain:${b[1]}:loader:eager tiny:plain:${b[1]}:device:eager tiny:plain:${b[2]}:device:eager
+          tiny:plain:${b[1]}:device:graphs tiny:plain:${b[2]}:device:graphs
+          tiny:plain:${b[0]}:device:eager tiny:mask_aware:${b[0]}:device:eager tiny:mask_aware:${b[2]}:device:eager
+          r50:plain:${b[3]}:device:eager r50:mask_aware:${b[3]}:device:eager)
+    run loop timeout ${LOOP_S:-270} python scripts/bench_train_loop.py --device $dev --world-dir "$wdir" --check "${steps[@]}" \
+        --out "$OUT/train_loop.json" --configs "${cfgs[@]}"
+    [ "${COMPILE:-1}" = 1 ] && run loop_compile timeout ${COMPILE_S:-150} python scripts/bench_train_loop.py --device $dev \
+        --world-dir "$wdir" "${steps[@]}" --out "$OUT/train_loop_compile.json" \
+        --configs tiny:plain:${b[2]}:device:eager tiny:plain:${b[2]}:device:compile
+    run r50_step timeout ${R50_S:-120} python scripts/bench_train.py --preset r50 --device $dev --batch 2 --amp --warmup 3 \
+        --iters 10 --modes plain mask_aware "${r50hw[@]}" --out "$OUT/bench_train_r50.json"
+    run r50_fps timeout ${FPS_S:-120} python scripts/bench_model.py "${r50model[@]}" --device $dev --cuda-graph --warmup 5 \
+        --iters 20 --out "$OUT/bench_model_r50.json"
+    python - "$OUT" <<'PY'
+import json, pathlib, sys
+out = pathlib.Path(sys.argv[1])
+load = lambda n: json.loads((out / n).read_text()) if (out / n).is_file() else {}
+loop, comp, step, fps = load("train_loop.json"), load("train_loop_compile.json"), load("bench_train_r50.json"), load("bench_model_r50.json")
+print(f"=== train_bench on {loop.get('device', step.get('device', '?'))}")
+for k, v in loop.get("checks", {}).items():
+    print(f"check {k}: {'ok' if v.get('ok', True) else 'FAILED'} " + json.dumps({a: b for a, b in v.items() if a != 'ok'})[:150])
+rows = {**loop.get("loops", {}), **{k + " (compile run)": v for k, v in comp.get("loops", {}).items()}}
+sps = {k: v.get("samples_per_s") for k, v in rows.items() if "error" not in v}
+print("| configuration | samples/s | step ms | note |")
+print("|---|---|---|---|")
+for k, v in rows.items():
+    b = int(k.split(":")[2])
+    if "error" in v:
+        print(f"| {k} | - | - | {v['error'][:70]} |")
+    else:
+        note = " ".join(x for x in (f"left to host {v['left_to_host']}" if v.get("left_to_host") else "",
+                                   f"graphs {v['graphs'][:40]}" if v.get("graphs") else "") if x)
+        print(f"| {k} | {v['samples_per_s']:.0f} | {1e3 * b / v['samples_per_s']:.1f} | {note} |")
+def ratio(a, b):
+    return f"{sps[b] / sps[a]:.2f}x" if sps.get(a) and sps.get(b) else "-"
+names = list(rows)
+for bsz in sorted({k.split(":")[2] for k in names if ":mask_aware:" in k}):
+    pre = f"{names[0].split(':')[0]}"
+    for p in ("tiny", "r50"):
+        plain, masked = f"{p}:plain:{bsz}:device:eager", f"{p}:mask_aware:{bsz}:device:eager"
+        if plain in sps and masked in sps:
+            print(f"{p} mask-aware / plain step, batch {bsz} (loop): {ratio(masked, plain)}")
+if step.get("median_s"):
+    m = step["median_s"]
+    print(f"R50 step 6x450x800 batch 2 (bench_train): plain {1e3 * m['plain']['total']:.1f} ms, mask-aware "
+          f"{1e3 * m['mask_aware']['total']:.1f} ms, ratio {m['mask_aware']['total'] / m['plain']['total']:.2f}x")
+k = fps.get("splat_kernel", {}).get("fp32", {})
+g = fps.get("cuda_graph", {})
+if k:
+    print(f"R50 inference fp32: eager {k['fps']:.1f} FPS ({k['median_ms']:.1f} ms)" +
+          (f", CUDA graph {g['fps']:.1f} FPS ({g['median_ms']:.1f} ms, max |diff| {g['max_abs_diff_vs_eager']:.1e})" if "fps" in g
+           else f", CUDA graph: {g.get('failed', 'not run')}"))
+PY
     ;;
   experiments)  # both bundles unpacked; Tab. 2 / Tab. 3 rows on the default world with the demo's tiny-model recipe
     # The world is simulated here (device=cuda) if missing; the label stores are the ones recon=cpu makes

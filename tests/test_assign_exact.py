@@ -12,64 +12,15 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from mapping.train.assign import AssignConfig, AssignmentProblem, SolveStatus, assign
+from mapping.train.assign import AssignConfig, assign
 from mapping.train.assign.batched import solve_batch
-from mapping.train.assign.hybrid import objective
+from mapping.train.assign.checks import KINDS, batched_objectives, cpsat_objective, random_problem
 from mapping.train.assign.problem import ProblemBatch
 
-SCALE = 1e4
 CONFIGS = {
     "default": AssignConfig(),  # top-3 labels per subsegment within 5 m
     "wide": AssignConfig(candidates_per_subsegment=4, max_label_distance_m=math.inf, max_subset_size=3),
 }
-KINDS = ("random", "no_labels", "all_masked", "more_labels", "one_class", "all_split")
-
-
-def random_problem(rng, kind: str) -> AssignmentProblem:
-    """Costs on the 1 / SCALE grid (so rounding is exact and ties are common), distances in [0, 9] m."""
-    q = int(rng.integers(1, 10))
-    g = {"no_labels": 0, "more_labels": q + int(rng.integers(1, 6))}.get(kind, int(rng.integers(1, 12)))
-    if kind == "all_masked":
-        counts = np.zeros(q, np.int64)
-    elif kind == "all_split":
-        counts = rng.integers(2, 5, size=q)
-    else:
-        counts = rng.choice([0, 1, 1, 2, 2, 3, 4, 5], size=q)
-    s = int(counts.sum())
-    classes = np.zeros(g, np.int64) if kind == "one_class" else rng.integers(0, 3, size=g)
-    return AssignmentProblem(
-        o2o_cost=rng.integers(-20_000, 120_000, size=(q, g)) / SCALE,
-        label_classes=classes.astype(np.int64),
-        sub_owner=np.repeat(np.arange(q), counts).astype(np.int64),
-        sub_cost=rng.integers(-20_000, 60_000, size=(s, g)) / SCALE,
-        sub_distance=np.round(rng.uniform(0.0, 9.0, size=(s, g)), 1),
-    )
-
-
-def batched_objectives(problems, cfg: AssignConfig) -> tuple[list[int], int]:
-    """Objective of the batched solution of every problem (batches of equal Q), the host path for those
-    it leaves; and how many it left."""
-    out: list[int | None] = [None] * len(problems)
-    left = 0
-    by_q: dict[int, list[int]] = {}
-    for k, p in enumerate(problems):
-        by_q.setdefault(p.num_predictions, []).append(k)
-    for ks in by_q.values():
-        sol = solve_batch(ProblemBatch.from_problems([problems[k] for k in ks], cfg.max_subset_size), cfg)
-        for row, k in enumerate(ks):
-            if bool(sol.needs_host[row]):
-                left += 1
-                out[k] = objective(problems[k], assign(problems[k], cfg), cfg)
-            else:
-                out[k] = int(sol.objective[row])
-    return out, left
-
-
-def cpsat_objective(problem: AssignmentProblem, cfg: AssignConfig) -> int:
-    whole = dataclasses.replace(cfg, use_relaxation_bound=False, deterministic_time_limit=60.0, time_limit_s=120.0)
-    r = assign(problem, whole)
-    assert r.status in (SolveStatus.OPTIMAL, SolveStatus.EMPTY, SolveStatus.HUNGARIAN), r.status
-    return objective(problem, r, whole)
 
 
 def _check(count: int, seed: int) -> Counter:

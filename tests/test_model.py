@@ -413,3 +413,21 @@ def test_decoder_refinement(decoupled):
     _, points = dec(bev)
     grads = torch.autograd.grad(points[1].sum(), [dec.reg_branches[0][-1].weight, dec.reg_branches[1][-1].weight])
     assert torch.count_nonzero(grads[0]) == 0 and grads[1].abs().sum() > 0
+
+
+def test_self_attention_equals_multihead_attention():
+    # the decoder's fused self-attention reads nn.MultiheadAttention's parameters: same values, and the same
+    # gradients for them (no dropout here: its random draws differ)
+    from mapping.model.decoder import self_attention
+
+    torch.manual_seed(0)
+    mha = torch.nn.MultiheadAttention(32, 4, dropout=0.0, batch_first=True)
+    x, pos = torch.randn(3, 6, 32), torch.randn(3, 6, 32)
+    ref = mha(x + pos, x + pos, x, need_weights=False)[0]
+    got = self_attention(mha, x + pos, x)
+    torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
+    cot = torch.randn_like(ref)
+    g_ref = torch.autograd.grad(ref, [mha.in_proj_weight, mha.out_proj.weight], cot)
+    g_got = torch.autograd.grad(got, [mha.in_proj_weight, mha.out_proj.weight], cot)
+    for a, b in zip(g_got, g_ref):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)

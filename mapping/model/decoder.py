@@ -80,8 +80,8 @@ class PointSamplingAttention(nn.Module):
         q = query + query_pos
         offsets = self.sampling_offsets(q).view(b, m, nh, npts, 2)
         # Offsets are in BEV cells along (x, y); u spans H rows and v spans W columns.
-        scale = offsets.new_tensor([1.0 / hb, 1.0 / wb])
-        loc = reference[:, :, None, None, :] + offsets * scale  # (B, M, heads, P, 2) as (u, v)
+        scaled = torch.stack([offsets[..., 0] * (1.0 / hb), offsets[..., 1] * (1.0 / wb)], -1)  # no host copy
+        loc = reference[:, :, None, None, :] + scaled  # (B, M, heads, P, 2) as (u, v)
         grid = points_to_grid(loc).permute(0, 2, 1, 3, 4).reshape(b * nh, m, npts, 2)
         sampled = F.grid_sample(value, grid.to(value.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
         weights = self.attention_weights(q).view(b, m, nh, npts).softmax(-1)
@@ -89,6 +89,21 @@ class PointSamplingAttention(nn.Module):
         out = (sampled * weights.to(sampled.dtype)).sum(-1)  # (B heads, C / heads, M)
         out = out.view(b, c, m).transpose(1, 2)
         return query + self.dropout(self.output_proj(out))
+
+
+def self_attention(mha: nn.MultiheadAttention, qk: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """mha(qk, qk, value)[0] (batch first, no mask) in fewer launches: query and key share their input, so
+    their projections are one matmul, then scaled_dot_product_attention (dropout on the attention weights
+    while training, as nn.MultiheadAttention). The module's parameters are used as they are, so
+    checkpoints are unchanged. The decoder runs this 2 x layers times per forward: at the R50 preset's
+    small tensors each launch saved is time saved."""
+    n, s, c = qk.shape
+    heads = mha.num_heads
+    w, b = mha.in_proj_weight, mha.in_proj_bias
+    q, k = F.linear(qk, w[: 2 * c], b[: 2 * c]).view(n, s, 2, heads, c // heads).permute(2, 0, 3, 1, 4)
+    v = F.linear(value, w[2 * c :], b[2 * c :]).view(n, s, heads, c // heads).transpose(1, 2)
+    out = F.scaled_dot_product_attention(q, k, v, dropout_p=mha.dropout if mha.training else 0.0)
+    return mha.out_proj(out.transpose(1, 2).reshape(n, s, c))
 
 
 class DecoderLayer(nn.Module):
@@ -108,8 +123,7 @@ class DecoderLayer(nn.Module):
         self.dropout = nn.Dropout(cfg.dropout)
 
     def _self(self, k: int, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        qk = x + pos
-        return self.norms[k](x + self.dropout(self.self_attn[k](qk, qk, x, need_weights=False)[0]))
+        return self.norms[k](x + self.dropout(self_attention(self.self_attn[k], x + pos, x)))
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, reference: torch.Tensor, bev: torch.Tensor) -> torch.Tensor:
         """x, pos (B, Q, L, C); reference (B, Q, L, 2) -> (B, Q, L, C)."""

@@ -29,8 +29,8 @@ def camera_params(
     """
     k_eff = img_aug @ intrinsics
     h, w = image_hw
-    scale = k_eff.new_tensor([1.0 / w, 1.0 / h]).view(1, 1, 2, 1)
-    return torch.cat([(k_eff[..., :2, :] * scale).flatten(-2), cam_to_ego[..., :3, :].flatten(-2)], dim=-1)
+    rows = torch.stack([k_eff[..., 0, :] * (1.0 / w), k_eff[..., 1, :] * (1.0 / h)], -2)  # no host-to-device copy
+    return torch.cat([rows.flatten(-2), cam_to_ego[..., :3, :].flatten(-2)], dim=-1)
 
 
 class _SqueezeExcite(nn.Module):

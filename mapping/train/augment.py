@@ -16,6 +16,7 @@ apply_photometric_torch for a batch on the device (the device data path).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -130,25 +131,30 @@ def _rgb_to_hsv(rgb: torch.Tensor) -> torch.Tensor:
     r, g, b = rgb.unbind(-1)
     v = torch.maximum(torch.maximum(r, g), b)
     diff = v - torch.minimum(torch.minimum(r, g), b)
-    eps = torch.tensor(np.finfo(np.float32).eps, dtype=_F32, device=rgb.device)
+    eps = float(np.finfo(np.float32).eps)  # FLT_EPSILON; Python scalars: no host-to-device copies
     s = diff / (v.abs() + eps)
-    k = torch.tensor(60.0, dtype=_F32, device=rgb.device) / (diff + eps)
+    k = 60.0 / (diff + eps)
     h = torch.where(v == r, (g - b) * k, torch.where(v == g, (b - r) * k + 120.0, (r - g) * k + 240.0))
     return torch.stack([torch.where(h < 0, h + 360.0, h), s, v], -1)
+
+
+@functools.cache
+def _sectors(device: torch.device) -> torch.Tensor:
+    """OpenCV's HSV2RGB sector table (b, g, r tab indices per sector), reversed to (r, g, b), once per device."""
+    return torch.tensor([[1, 3, 0], [1, 0, 2], [3, 0, 1], [0, 2, 1], [0, 1, 3], [2, 1, 0]], device=device).flip(-1)
 
 
 def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
     """(..., 3) HSV (H degrees) -> RGB in [0, 1], as OpenCV's float HSV2RGB."""
     h, s, v = hsv.unbind(-1)
-    h6 = h * torch.tensor(6.0 / 360.0, dtype=_F32, device=hsv.device)
+    h6 = h * float(np.float32(6.0) / np.float32(360.0))  # OpenCV's float hscale
     h6 = torch.remainder(h6, 6.0)
     sector = torch.floor(h6)
     f = h6 - sector
     sector = sector.long().clamp(0, 5)
     tab = torch.stack([v, v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))], -1)
     # OpenCV's sector table gives (b, g, r) tab indices; RGB output takes them as (r, g, b) = [2], [1], [0]
-    order = torch.tensor([[1, 3, 0], [1, 0, 2], [3, 0, 1], [0, 2, 1], [0, 1, 3], [2, 1, 0]], device=hsv.device)
-    idx = order[sector].flip(-1)  # (..., 3) r, g, b
+    idx = _sectors(hsv.device)[sector]  # (..., 3) r, g, b
     rgb = torch.gather(tab, -1, idx)
     return torch.where((s == 0)[..., None], v[..., None].expand_as(rgb), rgb)
 

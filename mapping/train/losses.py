@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from mapping.conventions import BEV, POLYGON_CLASSES
-from mapping.geometry import permutations_torch
+from mapping.conventions import BEV
+from mapping.geometry import permutations_torch, polygon_class_ids
 from mapping.model.model import MapOutputs
 from mapping.train.config import LossConfig
 from mapping.train.dataset import Batch
@@ -104,7 +104,7 @@ def best_permutation(
 
 
 def _metres(uv: torch.Tensor) -> torch.Tensor:
-    return uv * uv.new_tensor(_EXTENT)  # edge vectors only: the offset cancels
+    return torch.stack([uv[..., 0] * _EXTENT[0], uv[..., 1] * _EXTENT[1]], -1)  # edge vectors only: the offset cancels
 
 
 def direction_loss_target(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -124,7 +124,7 @@ def masked_bce(logits: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor,
     if logits.shape != targets.shape:
         raise ValueError(f"seg logits {tuple(logits.shape)} and targets {tuple(targets.shape)} differ in shape")
     w = valid.to(logits.dtype).unsqueeze(-3).expand_as(logits)
-    pos = logits.new_tensor(pos_weight)
+    pos = torch.full((1,), float(pos_weight), dtype=logits.dtype, device=logits.device)  # no host-to-device copy
     loss = F.binary_cross_entropy_with_logits(logits, targets, pos_weight=pos, reduction="none")
     return (loss * w).sum() / w.sum().clamp(min=1.0)
 
@@ -211,7 +211,7 @@ class MapCriterion:
             label_pts = batch.label_points.float()[None].expand(layers, -1, -1, -1, -1)
             at = o2o.clamp(min=0)[..., None, None].expand(-1, -1, -1, n, 2)
             tgt = torch.gather(label_pts, 2, at).reshape(-1, n, 2)
-            closed = torch.isin(torch.gather(classes, 2, o2o.clamp(min=0)), _polygon_ids(logits.device)).reshape(-1)
+            closed = torch.isin(torch.gather(classes, 2, o2o.clamp(min=0)), polygon_class_ids(logits.device)).reshape(-1)
             l1, perm = best_permutation(flat_pts, tgt, closed)
         else:
             l1, perm = flat_pts.new_zeros(flat_pts.shape[0]), flat_pts
@@ -252,7 +252,7 @@ class MapCriterion:
         pos = torch.zeros(rows + 1, dtype=torch.long, device=dev).scatter_(0, torch.where(matched, rank, rows), flat)[:-1]
         live = torch.arange(rows, device=dev) < matched.sum()
         classes = batch.label_classes.reshape(-1)  # (B G)
-        is_poly = torch.isin(classes, _polygon_ids(dev))
+        is_poly = torch.isin(classes, polygon_class_ids(dev))
         first_row = (pos // q % bsz) * g + m.first.reshape(-1)[pos].clamp(min=0)  # label row of each packed query
         pred_r = render_elements(points.reshape(-1, n, 2)[pos].float(), is_poly[first_row], c.dice_shape, c.tau_line,
                                  c.tau_polygon, active=live)  # fmt: skip
@@ -280,5 +280,3 @@ class MapCriterion:
         return loss.new_zeros(layers).index_add(0, pos // (bsz * q), loss)
 
 
-def _polygon_ids(device) -> torch.Tensor:
-    return torch.tensor(sorted(POLYGON_CLASSES), device=device)

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from mapping.conventions import BEV, POLYGON_CLASSES, BevGrid
-from mapping.geometry import MaskSplit, permutations_torch
+from mapping.geometry import MaskSplit, permutations_torch, polygon_class_ids
 from mapping.train.assign.config import CostConfig
 from mapping.train.assign.problem import AssignmentProblem, ProblemBatch
 from mapping.train.losses_raster import render_elements
@@ -181,8 +181,9 @@ def _check_batch(logits, points, sample, label_classes, label_points, split) -> 
             )
 
 
-def _extent(grid: BevGrid, like: torch.Tensor) -> torch.Tensor:
-    return like.new_tensor([grid.x_range[1] - grid.x_range[0], grid.y_range[1] - grid.y_range[0]])
+def _metres(uv: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+    """Normalised (u, v) -> metres from the range's corner (scale only; no host-to-device copy)."""
+    return torch.stack([uv[..., 0] * (grid.x_range[1] - grid.x_range[0]), uv[..., 1] * (grid.y_range[1] - grid.y_range[0])], -1)
 
 
 def _slots(split: MaskSplit, p: int, q: int, k: int, dt: torch.dtype):
@@ -204,8 +205,7 @@ def _overlap_by_piece(pieces: torch.Tensor, labels: torch.Tensor, grid: BevGrid)
     """(S, G) overlap_distance of each piece (S, L, 2) against its own labels (S, G, L, 2), metres."""
     s, n, _ = pieces.shape
     g = labels.shape[1]
-    scale = _extent(grid, pieces)
-    d = torch.cdist(pieces * scale, (labels * scale).reshape(s, g * n, 2)).view(s, n, g, n)
+    d = torch.cdist(_metres(pieces, grid), _metres(labels, grid).reshape(s, g * n, 2)).view(s, n, g, n)
     return torch.minimum(d.min(3).values.mean(1), d.min(1).values.mean(2))
 
 
@@ -256,7 +256,7 @@ def problem_batch(
     with torch.autocast(dev.type, enabled=False):
         classes = label_classes.to(dev).long()
         valid_b = classes >= 0
-        poly_b = torch.isin(classes, torch.tensor(sorted(POLYGON_CLASSES), device=dev)) & valid_b
+        poly_b = torch.isin(classes, polygon_class_ids(dev)) & valid_b
         labels_b = label_points.to(device=dev, dtype=dt)
         b, g = classes.shape
         cls_p, poly_p = classes[sample], poly_b[sample]

@@ -31,8 +31,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from mapping.conventions import POLYGON_CLASSES
-from mapping.geometry import MaskSplit, split_by_mask
+from mapping.geometry import MaskSplit, polygon_class_ids, split_by_mask
 from mapping.model.model import MapOutputs
 from mapping.train.assign.batched import STATUSES, BatchSolution, solve_batch, unsupported
 from mapping.train.assign.config import AssignConfig, CostConfig
@@ -182,8 +181,7 @@ def split_predictions(points: torch.Tensor, logits: torch.Tensor, masks: torch.T
     ring. A prediction left with no run (fully masked, or only runs shorter than
     MIN_SUBSEGMENT_POINTS) has num_pieces 0.
     """
-    polygon = torch.tensor(sorted(POLYGON_CLASSES), device=logits.device)
-    closed = torch.isin(logits.argmax(-1), polygon)
+    closed = torch.isin(logits.argmax(-1), polygon_class_ids(logits.device))
     kw = dict(normalized=True, num_points=points.shape[1], mask_index=mask_index)
     return split_by_mask(points.detach().float(), closed, masks, **kw)
 
