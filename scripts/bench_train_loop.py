@@ -318,7 +318,7 @@ def main() -> None:
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
-    specs = [Spec.parse(c) for c in (args.configs or CPU_CONFIGS)]
+    specs = list(dict.fromkeys(Spec.parse(c) for c in (args.configs or CPU_CONFIGS)))  # each once, in order
     register_configs()
     t0 = time.perf_counter()
     if args.world_dir is not None:
@@ -353,8 +353,12 @@ def main() -> None:
     loops: dict[str, Loop] = {}
     for spec in specs:
         try:
+            t1 = time.perf_counter()
             loops[spec.name] = Loop(spec, build(spec, args, store, labels_root))
+            t2 = time.perf_counter()
             loops[spec.name].run(args.warmup, record=False)
+            print(f"{spec.name}: built in {t2 - t1:.1f} s, {args.warmup} warm-up steps in {time.perf_counter() - t2:.1f} s",
+                  flush=True)  # fmt: skip
         except Exception as e:  # noqa: BLE001 (report it, time the others)
             record["loops"][spec.name] = {"error": f"{type(e).__name__}: {e}"}
             traceback.print_exc()

@@ -46,12 +46,14 @@ case $phase in
     [ -f .gpu_extras/setup.sh ] && source .gpu_extras/setup.sh
     dev=${DEVICE:-cuda}
     export PMT_DATA_ROOT=${DATA:-/tmp/d}
-    if [ "${SMALL:-0}" = 1 ]; then
-      world=(world=tiny); b=(2 2 2 2); r50hw=(--height 64 --width 128 --cameras 2); r50model=(--preset tiny --height 64 --width 128 --cameras 2)
+    if [ "${SMALL:-0}" = 1 ]; then  # a CPU: every piece runs, the tiny model stands in for R50 (its CPU step takes minutes)
+      world=(world=tiny); b=(2 2 2 2); r50=tiny; step=(--height 64 --width 128 --cameras 2 --warmup 1 --iters 2)
+      fps=(--preset tiny --height 64 --width 128 --cameras 2 --warmup 1 --iters 3)
       steps=(--warmup 1 --steps 2 --chunk 1 --check-problems 20)
     else
-      world=(world.locations.count=11 world.locations.val_count=1); b=(16 32 64 2); r50hw=(); r50model=(--preset r50)
-      steps=(--warmup 3 --steps 15 --chunk 5 --check-problems 300)
+      world=(world.locations.count=11 world.locations.val_count=1); b=(16 32 64 2); r50=r50; step=(--warmup 3 --iters 10)
+      fps=(--preset r50 --warmup 5 --iters 20)
+      steps=(--warmup 3 --steps 15 --chunk 5 --check-problems 200)
     fi
     run simulate timeout ${SIM_S:-150} python scripts/simulate.py device=$dev "${world[@]}"
     wdir=$(ls -td "$PMT_DATA_ROOT"/worlds/*/ | head -n 1)
@@ -59,16 +61,17 @@ case $phase in
     cfgs=(tiny:plain:${b[1]}:loader:eager tiny:plain:${b[1]}:device:eager tiny:plain:${b[2]}:device:eager
           tiny:plain:${b[1]}:device:graphs tiny:plain:${b[2]}:device:graphs
           tiny:plain:${b[0]}:device:eager tiny:mask_aware:${b[0]}:device:eager tiny:mask_aware:${b[2]}:device:eager
-          r50:plain:${b[3]}:device:eager r50:mask_aware:${b[3]}:device:eager)
+          $r50:plain:${b[3]}:device:eager $r50:mask_aware:${b[3]}:device:eager)
     run loop timeout ${LOOP_S:-270} python scripts/bench_train_loop.py --device $dev --world-dir "$wdir" --check "${steps[@]}" \
         --out "$OUT/train_loop.json" --configs "${cfgs[@]}"
+    run r50_step timeout ${R50_S:-120} python scripts/bench_train.py --preset $r50 --device $dev --batch 2 --amp \
+        --modes plain mask_aware "${step[@]}" --out "$OUT/bench_train_r50.json"
+    run r50_fps timeout ${FPS_S:-100} python scripts/bench_model.py "${fps[@]}" --device $dev --cuda-graph \
+        --out "$OUT/bench_model_r50.json"
+    # last: torch.compile's first compile can take minutes (capped)
     [ "${COMPILE:-1}" = 1 ] && run loop_compile timeout ${COMPILE_S:-150} python scripts/bench_train_loop.py --device $dev \
         --world-dir "$wdir" "${steps[@]}" --out "$OUT/train_loop_compile.json" \
         --configs tiny:plain:${b[2]}:device:eager tiny:plain:${b[2]}:device:compile
-    run r50_step timeout ${R50_S:-120} python scripts/bench_train.py --preset r50 --device $dev --batch 2 --amp --warmup 3 \
-        --iters 10 --modes plain mask_aware "${r50hw[@]}" --out "$OUT/bench_train_r50.json"
-    run r50_fps timeout ${FPS_S:-120} python scripts/bench_model.py "${r50model[@]}" --device $dev --cuda-graph --warmup 5 \
-        --iters 20 --out "$OUT/bench_model_r50.json"
     python - "$OUT" <<'PY'
 import json, pathlib, sys
 out = pathlib.Path(sys.argv[1])
@@ -100,7 +103,7 @@ for bsz in sorted({k.split(":")[2] for k in names if ":mask_aware:" in k}):
             print(f"{p} mask-aware / plain step, batch {bsz} (loop): {ratio(masked, plain)}")
 if step.get("median_s"):
     m = step["median_s"]
-    print(f"R50 step 6x450x800 batch 2 (bench_train): plain {1e3 * m['plain']['total']:.1f} ms, mask-aware "
+    print(f"{step.get('args', {}).get('preset', 'r50')} step batch 2 (bench_train): plain {1e3 * m['plain']['total']:.1f} ms, mask-aware "
           f"{1e3 * m['mask_aware']['total']:.1f} ms, ratio {m['mask_aware']['total'] / m['plain']['total']:.2f}x")
 k = fps.get("splat_kernel", {}).get("fp32", {})
 g = fps.get("cuda_graph", {})

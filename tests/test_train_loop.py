@@ -128,3 +128,21 @@ def test_fit_evaluates_logs_and_reports(world, tiny_model, tmp_path):
     assert "Validation AP" in (tmp_path / "run" / "report.md").read_text()
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["epoch_1.pt", "epoch_2.pt", "last.pt"]
     assert any((tmp_path / "run" / "tb").iterdir())
+
+
+def test_graphed_model_equals_eager(device, world, tiny_model):
+    # CUDA only (the CPU has no graphs): the replayed forward gives the eager outputs, a partial batch runs eagerly
+    if not device.startswith("cuda"):
+        pytest.skip("CUDA graphs need a CUDA device")
+    from mapping.train.accelerate import GraphedModel
+
+    trainer = _trainer(world, tiny_model, batch_size=2)
+    trainer.model.to(device)
+    batch = next(iter(trainer.loader)).to(device)
+    graphed = GraphedModel(trainer.model, 2, amp=False)
+    args = (batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
+    out, ref = graphed(*args), trainer.model(*args)
+    assert graphed.failed is None, graphed.failed
+    torch.testing.assert_close(out.points, ref.points, atol=1e-4, rtol=1e-4)
+    one = graphed(*(a[:1] for a in args))  # another shape: eager
+    assert one.points.shape[1] == 1

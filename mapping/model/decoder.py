@@ -53,6 +53,7 @@ class PointSamplingAttention(nn.Module):
         self.attention_weights = nn.Linear(embed_dims, heads * points)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.dropout = nn.Dropout(dropout)
+        self._cell_sizes: dict[tuple, torch.Tensor] = {}
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -70,6 +71,14 @@ class PointSamplingAttention(nn.Module):
             nn.init.xavier_uniform_(lin.weight)
             nn.init.zeros_(lin.bias)
 
+    def _cell_size(self, like: torch.Tensor, hb: int, wb: int) -> torch.Tensor:
+        """(1 / H, 1 / W) on like's device, made once per BEV shape: a new tensor per call would be a
+        host-to-device copy, which waits for the device (and cannot be captured in a CUDA graph)."""
+        key = (like.device, like.dtype, hb, wb)
+        if key not in self._cell_sizes:
+            self._cell_sizes[key] = torch.tensor([1.0 / hb, 1.0 / wb], dtype=like.dtype, device=like.device)
+        return self._cell_sizes[key]
+
     def forward(self, query: torch.Tensor, query_pos: torch.Tensor, reference: torch.Tensor, bev: torch.Tensor):
         """query, query_pos (B, M, C); reference (B, M, 2) as (u, v); bev (B, C, H, W) -> (B, M, C), residual added."""
         b, m, c = query.shape
@@ -80,8 +89,7 @@ class PointSamplingAttention(nn.Module):
         q = query + query_pos
         offsets = self.sampling_offsets(q).view(b, m, nh, npts, 2)
         # Offsets are in BEV cells along (x, y); u spans H rows and v spans W columns.
-        scaled = torch.stack([offsets[..., 0] * (1.0 / hb), offsets[..., 1] * (1.0 / wb)], -1)  # no host copy
-        loc = reference[:, :, None, None, :] + scaled  # (B, M, heads, P, 2) as (u, v)
+        loc = reference[:, :, None, None, :] + offsets * self._cell_size(offsets, hb, wb)  # (B, M, heads, P, 2) (u, v)
         grid = points_to_grid(loc).permute(0, 2, 1, 3, 4).reshape(b * nh, m, npts, 2)
         sampled = F.grid_sample(value, grid.to(value.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
         weights = self.attention_weights(q).view(b, m, nh, npts).softmax(-1)

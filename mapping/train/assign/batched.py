@@ -125,8 +125,7 @@ def _size_candidates(pb, sub_int, k: int, width: int, radius: float, classes, ov
     cost = sub_int[rows, pred][:, :, :k]  # (P, cap, k, G)
     c = pb.num_classes
     same = classes[:, None, :] == torch.arange(c, device=dev)[None, :, None]  # (P, C, G)
-    inf = torch.tensor(float("inf"), dtype=dist.dtype, device=dev)
-    dc = torch.where(same[:, None, None], dist[:, :, :, None, :], inf)  # (P, cap, k, C, G)
+    dc = torch.where(same[:, None, None], dist[:, :, :, None, :], float("inf"))  # (P, cap, k, C, G)
     vals, near = torch.sort(dc, dim=-1, stable=True)
     near, vals = near[..., :width], vals[..., :width]
     ok = torch.gather(same[:, None, None].expand(-1, cap, k, -1, -1), -1, near) & (vals <= radius)
@@ -279,12 +278,13 @@ class _Hybrid:
     def _penalty(self) -> torch.Tensor:
         """(P,) program.unassigned_penalty: above any difference in total matching cost."""
         c = self.cands
-        inf = torch.tensor(float("inf"), dtype=torch.float64, device=self.dev)
+        inf = float("inf")  # Python scalars: no host-to-device copies
         per = c.cost / c.size.clamp(min=1)
         lows = [torch.where(self.valid[:, None, :], self.o2o, inf).flatten(1), torch.where(c.valid, per, inf)]
         highs = [torch.where(self.valid[:, None, :], self.o2o, -inf).flatten(1), torch.where(c.valid, per, -inf)]
-        lo = torch.cat(lows + [inf.expand(self.p, 1)], 1).amin(1)
-        hi = torch.cat(highs + [-inf.expand(self.p, 1)], 1).amax(1)
+        edge = torch.full((self.p, 1), inf, dtype=torch.float64, device=self.dev)
+        lo = torch.cat(lows + [edge], 1).amin(1)
+        hi = torch.cat(highs + [-edge], 1).amax(1)
         big = torch.ceil(self.n_lab * (hi - lo) + lo.abs() + hi.abs()) + 1
         return torch.where(self.n_lab > 0, big, torch.ones_like(big))
 
