@@ -16,7 +16,7 @@ import torch
 from mapping.train import rundir
 from mapping.train.assign import AssignConfig
 from mapping.train.config import AugmentConfig, DataConfig, TrainConfig
-from mapping.train.costs import CostConfig
+from mapping.train.assign import CostConfig
 from mapping.train.run import build_trainer
 from mapping.train.rundir import LOCK_FILE, RunLock, RunLockedError
 from mapping.train.trainer import ResumeConfigError

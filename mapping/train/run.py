@@ -39,7 +39,7 @@ from mapping.train import ddp
 from mapping.train.assign import AssignConfig
 from mapping.train.config import LABEL_STORE_AUTO, DataConfig, TrainConfig
 from mapping.train.dataset import MapDataset, TargetSpec, centerline_targets, keyframes
-from mapping.train.matching import make_assigner
+from mapping.train.assign.matching import make_assigner
 from mapping.train.rundir import RunLock
 from mapping.train.subset import gt_subset
 from mapping.train.trainer import Trainer
@@ -201,7 +201,7 @@ def build_trainer(
             len(val_set) if val_set is not None else 0, dev, ctx.world_size,
         )  # fmt: skip
     return Trainer(
-        model, train_set, train, make_assigner(assign_cfg),
+        model, train_set, train, make_assigner(assign_cfg, dev),
         device=dev, val_set=val_set, val_masks=masks, val_labels=val_labels, ctx=ctx, seed=seed, config=config,
         val_gt=val_set.ground_truth() if data.centerlines and val_set is not None else None,
     )  # fmt: skip
