@@ -39,19 +39,18 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from engine.kernels.surfel_project import bin_splats
+from engine.kernels.surfel_api import check_surfels, make_views
+from engine.kernels.surfel_binning import bin_splats
 from engine.kernels.surfel_raster import (
     OrthoCameras,
     PerspectiveCameras,
-    _render_surfels,
-    check_surfels,
-    make_views,
     project_splats_bwd,
     rasterize_splats_bwd,
     rasterize_splats_fwd,
     render_splats_fwd,
     render_surfels,
 )
+from engine.kernels.surfel_twin import _render_surfels
 from mapping.conventions import PSEUDO_LABEL_PAD_PX, BevGrid, pseudo_label_grid
 
 FULL = dict(width=800, height=225, f=633.0, spacing=0.05, total=1_800_000, patch=(3.5, 11.5, 3.5),
@@ -190,7 +189,8 @@ def stage_times(params, cams, device, warmup, reps):
         "raster_fwd_ms": median_time(lambda: rasterize_splats_fwd(feats, views, binning), device, warmup, reps) * 1e3,
         "raster_bwd_ms": median_time(lambda: rasterize_splats_bwd(feats, views, binning, depth, alpha, T, last, *g),
                                      device, warmup, reps) * 1e3,
-        "project_bwd_ms": median_time(lambda: project_splats_bwd(grad_slot, quats, scales, feats, views, binning),
+        "project_bwd_ms": median_time(lambda: project_splats_bwd(grad_slot, means, quats, scales, opac, feats, views,
+                                                                 binning),
                                       device, warmup, reps) * 1e3,
     }
     return stats, times

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from engine.kernels.surfel_raster import OrthoCameras, PerspectiveCameras, _render_surfels, render_surfels
+from engine.kernels.surfel_raster import OrthoCameras, PerspectiveCameras, render_surfels
+from engine.kernels.surfel_twin import _render_surfels
 from mapping.conventions import BevGrid
 
 OUTPUTS = ("features", "depth", "alpha", "median_depth")
@@ -307,20 +308,20 @@ def test_gradient_of_one_output(device, rng, used):
 
 def test_key_buffer_paths_agree(device, rng):
     """Exact key buffers, padded ones (a remembered capacity) and an overflowing capacity (re-binned)."""
-    from engine.kernels import surfel_project
+    from engine.kernels import surfel_binning
 
     params = _random_persp_scene(rng, 60, torch.float32, device)
     cams = _persp(torch.float32, device)
     config = (str(params[0].device), False, 2, W, H)
     runs = []
     for capacity in (None, 100_000, 8):  # new camera configuration, padded, overflow
-        surfel_project._KEY_CAPACITY.pop(config, None)
+        surfel_binning._KEY_CAPACITY.pop(config, None)
         if capacity is not None:
-            surfel_project._KEY_CAPACITY[config] = capacity
+            surfel_binning._KEY_CAPACITY[config] = capacity
         p = [t.clone().requires_grad_(True) for t in params]
         out = render_surfels(*p, cams)
         _loss(out, np.random.default_rng(3)).backward()
-        runs.append((out, [t.grad for t in p], surfel_project._KEY_CAPACITY[config]))
+        runs.append((out, [t.grad for t in p], surfel_binning._KEY_CAPACITY[config]))
     remembered = runs[0][2]  # the count of the exact run, rounded up
     assert runs[1][2] == remembered < 100_000  # the padded run read its count and shrank the capacity
     assert runs[2][2] == remembered > 8  # the overflowing run re-binned exactly

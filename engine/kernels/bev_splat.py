@@ -35,7 +35,7 @@ import torch
 import warp as wp
 from torch.autograd.function import once_differentiable
 
-from engine.kernels.device import on_torch_stream, warp_device
+from engine.kernels.launch import Launcher, desc_nd, device_of, exec_of
 
 # The backward is hand-written: skip warp's adjoint code generation (faster compiles).
 wp.set_module_options({"enable_backward": False})
@@ -110,26 +110,19 @@ def _channel_block(device, channels: int) -> int:
 
 
 @functools.cache
-def _overloads(dtype: torch.dtype):
-    """Concrete (forward, backward context, backward prob) kernels for a dtype."""
+def _overloads(dtype: torch.dtype) -> tuple[Launcher, Launcher, Launcher]:
+    """Launchers of the concrete (forward, backward context, backward prob) kernels for a dtype."""
     a3 = wp.array3d(dtype=wp.float64 if dtype == torch.float64 else wp.float32)
     fwd = wp.overload(splat_bev_fwd_kernel, {"prob": a3, "context": a3, "out": a3})
     bwd_context = wp.overload(splat_bev_bwd_context_kernel, {"prob": a3, "grad_out": a3, "grad_context": a3})
     bwd_prob = wp.overload(splat_bev_bwd_prob_kernel, {"context": a3, "grad_out": a3, "grad_prob": a3})
-    return fwd, bwd_context, bwd_prob
+    return Launcher(fwd), Launcher(bwd_context), Launcher(bwd_prob)
 
 
-def _ctype(t: torch.Tensor):
-    return wp.from_torch(t, requires_grad=False, return_ctype=True)
-
-
-def _launch(kernel, dim: tuple[int, ...], args: list[object], like: torch.Tensor) -> None:
+def _launch(kernel: Launcher, dim: tuple[int, ...], args: list[object], like: torch.Tensor) -> None:
     if min(dim) == 0:
         return
-    device = warp_device(like)
-    with on_torch_stream(device):
-        inputs = [_ctype(a) if isinstance(a, torch.Tensor) else a for a in args]
-        wp.launch(kernel, dim=dim, inputs=inputs, device=device)
+    kernel(dim, [desc_nd(a) if isinstance(a, torch.Tensor) else a for a in args], *exec_of(like))
 
 
 class _SplatBevFn(torch.autograd.Function):
@@ -142,7 +135,7 @@ class _SplatBevFn(torch.autograd.Function):
         out = torch.zeros((batch, num_cells, context.shape[2]), dtype=prob.dtype, device=prob.device)
         fwd, _, _ = _overloads(prob.dtype)
         c = context.shape[2]
-        block = _channel_block(warp_device(prob), c)
+        block = _channel_block(device_of(prob), c)
         _launch(fwd, (bn, p, -(-c // block)), [prob, context, cells, cameras, block, out], prob)
         ctx.save_for_backward(prob, context, cells)
         ctx.cameras = cameras
@@ -161,7 +154,7 @@ class _SplatBevFn(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             grad_context = torch.empty_like(context)
             bn, p, c = context.shape
-            block = _channel_block(warp_device(prob), c)
+            block = _channel_block(device_of(prob), c)
             args = [prob, cells, ctx.cameras, block, grad_out, grad_context]
             _launch(bwd_context, (bn, p, -(-c // block)), args, prob)
         return grad_prob, grad_context, None, None, None

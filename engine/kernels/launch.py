@@ -1,27 +1,47 @@
-"""Low-overhead glue between torch tensors and warp launches (hot paths of the renderers).
+"""The one way kernel wrappers launch warp kernels on torch tensors (every engine/kernels wrapper).
 
-`wp.from_torch` and `wp.stream_from_torch` are general and therefore slow on a path that
-launches a handful of kernels per call (a few microseconds per tensor, and a new
-registered warp Stream per call), and `wp.launch` packs and checks every argument on every
-call. These helpers cache what does not change between calls (the warp device of a torch
-device, the warp Stream wrapping a torch stream, a recorded launch command per kernel),
-build bare array descriptors directly and replay recorded launches. A descriptor is only valid for contiguous tensors whose layout
-matches the kernel argument exactly (callers pass fresh or `.contiguous()` tensors); warp
-does not check descriptors at launch.
+Library code takes the device from its data: a torch tensor on 'cuda:1' runs its warp
+kernels on warp's 'cuda:1' and on torch's current stream there (`exec_of`). Launches go
+through `Launcher`, which records a warp launch command once per kernel, device and
+thread and then only overwrites its parameters: `wp.launch` packs and checks every
+argument on every call, `wp.from_torch` / `wp.stream_from_torch` cost microseconds per
+tensor and register a new Stream per call, which dominates paths that launch a handful of
+kernels per call. Arguments are bare array descriptors (`desc`, `desc2d`, `desc_nd`),
+Python scalars, or warp structs filled with descriptors (`StructArgs`). A descriptor is
+only valid for the tensor's current storage and layout; warp does not check descriptors
+at launch, so callers pass tensors whose dtype and shape match the kernel argument.
 """
 
 from __future__ import annotations
 
+import functools
+import os
 import threading
 
 import torch
 import warp as wp
 
-from engine.kernels.device import init_warp
-
 _DEVICES: dict[torch.device, wp.context.Device] = {}
 _STREAMS: dict[tuple[int, int], wp.Stream] = {}
 _ARRAY_T = None
+
+
+@functools.cache
+def init_warp() -> None:
+    """Initialise warp once, quietly unless WARP_VERBOSE is set."""
+    if not os.environ.get("WARP_VERBOSE"):
+        wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+
+
+def available_devices() -> list[str]:
+    """Warp device names usable here: 'cpu' always, then every CUDA device."""
+    init_warp()
+    return [str(d) for d in wp.get_devices()]
+
+
+def cuda_available() -> bool:
+    return any(d.startswith("cuda") for d in available_devices())
 
 
 def device_of(t: torch.Tensor) -> wp.context.Device:
@@ -78,13 +98,37 @@ def desc2d(t: torch.Tensor):
     return _array_type()(t.data_ptr(), 0, 2, (rows, cols), (cols * es, es))
 
 
+def desc_nd(t: torch.Tensor):
+    """N-D descriptor of a tensor of scalars with its own strides (any layout torch can view)."""
+    es = t.element_size()
+    return _array_type()(t.data_ptr(), 0, t.ndim, tuple(t.shape), tuple(s * es for s in t.stride()))
+
+
+class StructArgs:
+    """A warp struct argument filled field by field with descriptors and scalars.
+
+    `wp.launch` accepts it as it accepts a struct instance (through `__ctype__`), and replayed
+    launches take its ctypes structure directly, so array fields never go through warp.array.
+    """
+
+    __slots__ = ("_c",)
+
+    def __init__(self, struct, **fields):
+        self._c = struct.ctype()
+        for k, v in fields.items():
+            setattr(self._c, k, v)
+
+    def __ctype__(self):
+        return self._c
+
+
 class Launcher:
     """Replays launches of one warp kernel with new arguments.
 
     The first call per device records a `wp.launch(..., record_cmd=True)` command; later
-    calls overwrite its parameters in place (`set_param_at_index_from_ctype`: descriptors and
-    Python scalars only) and relaunch it, which skips `wp.launch`'s per-call argument
-    packing and checks. Commands are per thread (they hold mutable parameter blocks).
+    calls overwrite its parameters in place (`set_param_at_index_from_ctype`: descriptors,
+    struct arguments and Python scalars only) and relaunch it. Commands are per thread (they
+    hold mutable parameter blocks).
     """
 
     def __init__(self, kernel, block_dim: int | None = None):
@@ -103,7 +147,7 @@ class Launcher:
         else:
             cmd = entry[0]
             for i, a in enumerate(args):
-                cmd.set_param_at_index_from_ctype(i, a)
+                cmd.set_param_at_index_from_ctype(i, a.__ctype__() if isinstance(a, StructArgs) else a)
             if entry[1] != dim:
                 cmd.set_dim(dim)
                 entry[1] = dim

@@ -30,7 +30,7 @@ import torch
 import warp as wp
 from torch.autograd.function import once_differentiable
 
-from engine.kernels.device import on_torch_stream, warp_device
+from engine.kernels.launch import Launcher, desc_nd, exec_of
 
 # The backward is hand-written: skip warp's adjoint code generation (faster compiles).
 wp.set_module_options({"enable_backward": False})
@@ -186,19 +186,15 @@ def soft_raster_bwd_kernel(
 
 @functools.cache
 def _overloads(dtype: torch.dtype):
-    """Concrete (forward, backward) kernels for a dtype: launched with ctype arrays (no per-call
-    warp array objects), which a generic kernel cannot take."""
+    """Launchers of the concrete (forward, backward) kernels for a dtype (bare descriptors need a
+    concrete overload: a generic kernel resolves its types from warp arrays)."""
     f = wp.float64 if dtype == torch.float64 else wp.float32
     a3 = wp.array3d(dtype=f)
     fwd = wp.overload(soft_raster_fwd_kernel, {"points": a3, "tau_line": f, "tau_polygon": f, "out": a3})
     bwd = wp.overload(
         soft_raster_bwd_kernel, {"points": a3, "tau_line": f, "tau_polygon": f, "grad_out": a3, "grad_points": a3}
     )
-    return fwd, bwd
-
-
-def _ctype(t: torch.Tensor):
-    return wp.from_torch(t, requires_grad=False, return_ctype=True)
+    return Launcher(fwd), Launcher(bwd)
 
 
 class _SoftRasterFn(torch.autograd.Function):
@@ -209,16 +205,9 @@ class _SoftRasterFn(torch.autograd.Function):
         ctx.taus = (tau_line, tau_polygon)
         if out.numel() == 0:
             return out
-        device = warp_device(points)
         fwd, _ = _overloads(points.dtype)
-        with on_torch_stream(device):
-            wp.launch(
-                fwd,
-                dim=out.shape,
-                inputs=[_ctype(points), _ctype(is_polygon), tau_line, tau_polygon],
-                outputs=[_ctype(out)],
-                device=device,
-            )
+        fwd(tuple(out.shape), [desc_nd(points), desc_nd(is_polygon), tau_line, tau_polygon, desc_nd(out)],
+            *exec_of(points))
         return out
 
     @staticmethod
@@ -227,16 +216,10 @@ class _SoftRasterFn(torch.autograd.Function):
         points, is_polygon = ctx.saved_tensors
         grad_points = torch.zeros_like(points)
         if grad_out.numel() > 0:
-            device = warp_device(points)
             _, bwd = _overloads(points.dtype)
-            with on_torch_stream(device):
-                wp.launch(
-                    bwd,
-                    dim=grad_out.shape,
-                    inputs=[_ctype(points), _ctype(is_polygon), *ctx.taus, _ctype(grad_out.contiguous())],
-                    outputs=[_ctype(grad_points)],
-                    device=device,
-                )
+            grad_out = grad_out.contiguous()  # held here: a descriptor does not keep its tensor alive
+            bwd(tuple(grad_out.shape), [desc_nd(points), desc_nd(is_polygon), *ctx.taus, desc_nd(grad_out),
+                                        desc_nd(grad_points)], *exec_of(points))
         return grad_points, None, None, None, None, None
 
 

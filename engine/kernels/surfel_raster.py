@@ -1,11 +1,11 @@
 """Differentiable rendering of flat Gaussian surfels into perspective and orthographic views.
 
-`render_surfels` is the public entry: it validates, bins the surfels into 16 x 16 tiles
-(engine.kernels.surfel_project) and composites front to back per pixel with warp kernels;
-a hand-written backward kernel walks each pixel's list back to front. `_render_surfels`
-(engine.kernels.surfel_reference) is its pure-torch twin.
+`render_surfels` is the public entry: it validates (engine.kernels.surfel_api), bins the
+surfels into 16 x 16 tiles (engine.kernels.surfel_binning) and composites front to back per
+pixel with warp kernels; a hand-written backward kernel walks each pixel's list back to
+front. `_render_surfels` (engine.kernels.surfel_twin) is its pure-torch twin.
 
-Conventions: surfel parameters and splat evaluation as in engine.kernels.surfel_project
+Conventions: surfel parameters and splat evaluation as in engine.kernels.surfel_math
 (quaternions w, x, y, z; linear scales; opacities in [0, 1]); cameras as in
 engine.kernels.surfel_cameras. Outputs are channel-last, (V, H, W[, C]), row i / column j
 is the pixel centred at (j + 0.5, i + 0.5). Compositing over a zero background:
@@ -17,7 +17,7 @@ transmittance first drops to <= 0.5 (0 if it never does) and carries no gradient
 
 Kernels: one CUDA block of 256 threads per 16 x 16 tile, one CUDA warp per 8 x 4 pixels.
 Each pixel walks its tile's key-ordered splat records (box, splat, features; see
-engine.kernels.surfel_project) and evaluates a splat only inside its pixel box. Backward: a
+engine.kernels.surfel_binning) and evaluates a splat only inside its pixel box. Backward: a
 warp walks its lists back to front in step; per splat the lanes' gradients (dL/dP, dL/dopacity, dL/dfeatures) are summed across
 the warp by a shuffle reduce-scatter and added once per value into per-slot accumulators,
 which a per-surfel pass turns into parameter gradients (no atomics on the parameters, and
@@ -28,38 +28,17 @@ every gradient element written exactly once). On the CPU backend a warp is one t
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import warp as wp
 from torch.autograd.function import once_differentiable
 
-from engine.kernels.launch import Launcher, desc, desc2d, exec_of
+from engine.kernels.launch import Launcher, StructArgs, desc, exec_of
+from engine.kernels.surfel_api import COVERED, RenderOutput, ViewBatch, check_surfels, make_views, surfel_args
+from engine.kernels.surfel_binning import Binning, bin_splats, grad_width
 from engine.kernels.surfel_cameras import Cameras, OrthoCameras, PerspectiveCameras
-from engine.kernels.surfel_project import (
-    ALPHA_MIN,
-    REC,
-    T_MIN,
-    TILE,
-    Binning,
-    ViewBatch,
-    bin_splats,
-    grad_width,
-    splat_funcs,
-    wp_float,
-)
-
-MAX_TILE_IDS = 2**31 - 1  # tile id must fit the upper half of an int64 sort key
-COVERED = 0.5 * ALPHA_MIN  # alpha is 0 or >= 1/255 (the first contributor has T = 1): depth is defined above
-
-
-@dataclass(frozen=True)
-class RenderOutput:
-    """Per-pixel render of V views."""
-
-    features: torch.Tensor  # (V, H, W, C) composited features over a zero background
-    depth: torch.Tensor  # (V, H, W) expected depth in metres (camera z), 0 where alpha == 0
-    alpha: torch.Tensor  # (V, H, W) accumulated opacity, 1 - final transmittance
-    median_depth: torch.Tensor  # (V, H, W) depth where transmittance first drops to <= 0.5; no gradient
+from engine.kernels.surfel_math import ALPHA_MIN, REC, T_MIN, TILE, splat_funcs, wp_float
 
 
 _ANY_SNIPPET = """
@@ -123,20 +102,28 @@ def _flush_snippet(width: int, used: int, ctype: str) -> str:
     return "\n#if defined(__CUDA_ARCH__)\n" + "\n".join(cuda) + "\n#else\n" + "\n".join(cpu) + "\n#endif\n"
 
 
+@dataclass(frozen=True)
+class _RasterKernels:
+    PixelState: Any  # struct: depth, alpha, T, last of every pixel (the forward's record for the backward)
+    fwd: Launcher
+    bwd: Launcher
+    proj_bwd: Launcher
+
+
 @functools.cache
-def _raster_kernels(C: int, F):
+def _raster_kernels(C: int, F) -> _RasterKernels:
     vecC = wp.types.vector(C, F)
-    vec2 = wp.types.vector(2, F)
-    vec3 = wp.types.vector(3, F)
-    vec4 = wp.types.vector(4, F)
-    mat33 = wp.types.matrix((3, 3), F)
-    mat44 = wp.types.matrix((4, 4), F)
     GW = grad_width(C)
     vecG = wp.types.vector(GW, F)
     fn = splat_funcs(F)
-    eval_splat, eval_splat_bwd, ray_norm_sq = fn["eval_splat"], fn["eval_splat_bwd"], fn["ray_norm_sq"]
-    load_rect, load_splat, in_rect, tangents_bwd = fn["load_rect"], fn["load_splat"], fn["in_rect"], fn["tangents_bwd"]
-    aux_t, load4 = fn["aux_t"], fn["load4"]
+    vec2, vec3, vec4, mat33 = fn.vec2, fn.vec3, fn.vec4, fn.mat33
+    eval_splat, eval_splat_bwd, ray_norm_sq = fn.eval_splat, fn.eval_splat_bwd, fn.ray_norm_sq
+    load_rect, load_splat, in_rect, tangents_bwd = fn.load_rect, fn.load_splat, fn.in_rect, fn.tangents_bwd
+    aux_t, load4 = fn.aux_t, fn.load4
+    pixel_state = wp.struct(type(f"PixelState_c{C}_{F.__name__}", (), {
+        "__annotations__": {"depth": wp.array(dtype=F), "alpha": wp.array(dtype=F), "T": wp.array(dtype=F),
+                            "last": wp.array(dtype=wp.int32)},
+        "__module__": __name__, "__qualname__": f"PixelState_c{C}_{F.__name__}"}))
     FV = -(-C // 4)  # feature vec4 per record
     warp_any, warp_max = _warp_votes()
     module = f"surfel_raster_c{C}_{F.__name__}"
@@ -174,12 +161,13 @@ def _raster_kernels(C: int, F):
 
     @wp.kernel(enable_backward=False, module=module)
     def rasterize_splats_fwd_kernel(
-        ranges: wp.array2d(dtype=wp.int32), rec: wp.array(dtype=vec4), stride: int, intr: wp.array(dtype=vec4),
-        ortho: int, width: int, height: int,
-        tiles_x: int, tiles_per_view: int, out_feat: wp.array(dtype=vecC), out_depth: wp.array(dtype=F),
-        out_alpha: wp.array(dtype=F), out_T: wp.array(dtype=F), out_last: wp.array(dtype=wp.int32),
+        lists: fn.TileLists, views: fn.Views, out_feat: wp.array(dtype=vecC), out: pixel_state,
         out_median: wp.array(dtype=F),
     ):
+        ranges, rec, stride = lists.ranges, lists.rec, lists.stride
+        intr, ortho, width, height = views.intr, views.ortho, views.width, views.height
+        tiles_x, tiles_per_view = views.tiles_x, views.tiles_per_view
+        out_depth, out_alpha, out_T, out_last = out.depth, out.alpha, out.T, out.last
         p = pixel_of(wp.tid(), tiles_x, tiles_per_view)
         if p[2] >= width or p[3] >= height:
             return
@@ -234,12 +222,13 @@ def _raster_kernels(C: int, F):
     # 3 blocks of 256 per multiprocessor (<= 85 registers; 2 at the ~95 it would take): latency hiding
     @wp.kernel(enable_backward=False, module=module, launch_bounds=(TILE * TILE, 3))
     def rasterize_splats_bwd_kernel(
-        ranges: wp.array2d(dtype=wp.int32), rec: wp.array(dtype=vec4), stride: int, rec_slot: wp.array(dtype=wp.int32),
-        intr: wp.array(dtype=vec4), ortho: int, width: int, height: int, tiles_x: int, tiles_per_view: int, out_depth: wp.array(dtype=F),
-        out_alpha: wp.array(dtype=F), out_T: wp.array(dtype=F), out_last: wp.array(dtype=wp.int32),
-        grad_feat_out: wp.array(dtype=vecC), grad_depth_out: wp.array(dtype=F), grad_alpha_out: wp.array(dtype=F),
-        grad_slot: wp.array(dtype=F),
+        lists: fn.TileLists, views: fn.Views, out: pixel_state, grad_feat_out: wp.array(dtype=vecC),
+        grad_depth_out: wp.array(dtype=F), grad_alpha_out: wp.array(dtype=F), grad_slot: wp.array(dtype=F),
     ):
+        ranges, rec, stride, rec_slot = lists.ranges, lists.rec, lists.stride, lists.rec_slot
+        intr, ortho, width, height = views.intr, views.ortho, views.width, views.height
+        tiles_x, tiles_per_view = views.tiles_x, views.tiles_per_view
+        out_depth, out_alpha, out_T, out_last = out.depth, out.alpha, out.T, out.last
         # no early return before the loop: every lane of a warp takes part in its votes and shuffles
         p = pixel_of(wp.tid(), tiles_x, tiles_per_view)
         valid = p[2] < width and p[3] < height
@@ -310,12 +299,12 @@ def _raster_kernels(C: int, F):
 
     @wp.kernel(enable_backward=False, module=module)
     def project_splats_bwd_kernel(
-        quats: wp.array(dtype=vec4), scales: wp.array(dtype=vec2), w2c: wp.array(dtype=mat44), num_views: int,
-        counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), grad_slot: wp.array(dtype=F),
-        grad_means: wp.array(dtype=vec3), grad_quats: wp.array(dtype=vec4), grad_scales: wp.array(dtype=vec2),
-        grad_opacities: wp.array(dtype=F), grad_features: wp.array(dtype=vecC),
+        surf: fn.Surfels, views: fn.Views, counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32),
+        grad_slot: wp.array(dtype=F), grads: fn.Surfels, grad_features: wp.array(dtype=vecC),
     ):
         """Per surfel: sum its per-slot gradients over the views, chain through the projection, write once."""
+        quats, scales, w2c, num_views = surf.quats, surf.scales, views.w2c, views.w2c.shape[0]
+        grad_means, grad_quats, grad_scales, grad_opacities = grads.means, grads.quats, grads.scales, grads.opacities
         n = wp.tid()
         N = quats.shape[0]
         g_mean = vec3()
@@ -350,8 +339,12 @@ def _raster_kernels(C: int, F):
         grad_opacities[n] = g_o
         grad_features[n] = g_f
 
-    return {"fwd": Launcher(rasterize_splats_fwd_kernel, TILE * TILE), "bwd": Launcher(rasterize_splats_bwd_kernel, TILE * TILE),
-            "proj_bwd": Launcher(project_splats_bwd_kernel)}
+    return _RasterKernels(pixel_state, Launcher(rasterize_splats_fwd_kernel, TILE * TILE),
+                          Launcher(rasterize_splats_bwd_kernel, TILE * TILE), Launcher(project_splats_bwd_kernel))
+
+
+def _pixel_state(k: _RasterKernels, depth, alpha, T, last) -> StructArgs:
+    return StructArgs(k.PixelState, depth=desc(depth), alpha=desc(alpha), T=desc(T), last=desc(last))
 
 
 def rasterize_splats_fwd(features, views: ViewBatch, binning: Binning, ex=None):
@@ -364,10 +357,9 @@ def rasterize_splats_fwd(features, views: ViewBatch, binning: Binning, ex=None):
     depth, alpha, T, median = (torch.empty((V, H, W), **opts) for _ in range(4))
     last = torch.empty((V, H, W), dtype=torch.int32, device=features.device)
     device, stream = ex if ex is not None else exec_of(features)
-    k["fwd"](V * views.tiles_per_view * TILE * TILE, [
-        desc2d(binning.ranges), desc(binning.rec, 4), binning.rec_stride, desc(views.intr, 4), int(views.ortho), W, H,
-        views.tiles_x, views.tiles_per_view, desc(feat, C), desc(depth), desc(alpha), desc(T), desc(last),
-        desc(median)], device, stream)
+    k.fwd(V * views.tiles_per_view * TILE * TILE, [
+        binning.args(), views.args(), desc(feat, C), _pixel_state(k, depth, alpha, T, last), desc(median)], device,
+        stream)
     return feat, depth, alpha, T, last, median
 
 
@@ -384,24 +376,23 @@ def rasterize_splats_bwd(features, views: ViewBatch, binning: Binning, depth, al
     if binning.num_keys == 0:
         return binning.grad_slot
     device, stream = ex if ex is not None else exec_of(features)
-    k["bwd"](views.num_views * views.tiles_per_view * TILE * TILE, [
-        desc2d(binning.ranges), desc(binning.rec, 4), binning.rec_stride, desc(binning.rec_slot), desc(views.intr, 4),
-        int(views.ortho), views.width, views.height, views.tiles_x, views.tiles_per_view, desc(depth), desc(alpha),
-        desc(T), desc(last), desc(g_feat, C), desc(g_depth), desc(g_alpha), desc(binning.grad_slot)], device, stream)
+    k.bwd(views.num_views * views.tiles_per_view * TILE * TILE, [
+        binning.args(), views.args(), _pixel_state(k, depth, alpha, T, last), desc(g_feat, C), desc(g_depth),
+        desc(g_alpha), desc(binning.grad_slot)], device, stream)
     return binning.grad_slot
 
 
-def project_splats_bwd(grad_slot, quats, scales, features, views: ViewBatch, binning: Binning, ex=None):
+def project_splats_bwd(grad_slot, means, quats, scales, opacities, features, views: ViewBatch, binning: Binning,
+                       ex=None):
     """(dL/dmeans, dL/dquats, dL/dscales, dL/dopacities, dL/dfeatures) from the per-slot records."""
     N, C = quats.shape[0], features.shape[1]
     k = _raster_kernels(C, wp_float(quats.dtype))
     grads = (quats.new_empty((N, 3)), torch.empty_like(quats), torch.empty_like(scales), quats.new_empty(N),
              torch.empty_like(features))
     device, stream = ex if ex is not None else exec_of(quats)
-    k["proj_bwd"](N, [
-        desc(quats, 4), desc(scales, 2), desc(views.w2c, 16), views.num_views, desc(binning.counts),
-        desc(binning.offsets), desc(grad_slot), desc(grads[0], 3), desc(grads[1], 4), desc(grads[2], 2),
-        desc(grads[3]), desc(grads[4], C)], device, stream)
+    k.proj_bwd(N, [
+        surfel_args(means, quats, scales, opacities), views.args(), desc(binning.counts), desc(binning.offsets),
+        desc(grad_slot), surfel_args(*grads[:4]), desc(grads[4], C)], device, stream)
     return grads
 
 
@@ -435,7 +426,7 @@ class _RenderSplats(torch.autograd.Function):
         binning, (feat, depth, alpha, T, last, median) = render_splats_fwd(means, quats, scales, opacities, features,
                                                                            views, need_grad)
         ctx.views, ctx.binning, ctx.last, ctx.T = views, binning, last, T
-        ctx.save_for_backward(quats, scales, features, depth, alpha)
+        ctx.save_for_backward(means, quats, scales, opacities, features, depth, alpha)
         ctx.mark_non_differentiable(median)
         return feat, depth, alpha, median
 
@@ -445,7 +436,7 @@ class _RenderSplats(torch.autograd.Function):
         if ctx.empty:
             like = next(g for g in (g_feat, g_depth, g_alpha) if g is not None)
             return (*(like.new_zeros(shape) for shape in ctx.shapes), None, None)
-        quats, scales, features, depth, alpha = ctx.saved_tensors
+        means, quats, scales, opacities, features, depth, alpha = ctx.saved_tensors
         views, binning = ctx.views, ctx.binning
         if g_feat is None:
             g_feat = features.new_zeros(depth.shape + (features.shape[1],))
@@ -454,53 +445,8 @@ class _RenderSplats(torch.autograd.Function):
         ex = exec_of(features)
         grad_slot = rasterize_splats_bwd(features, views, binning, depth, alpha, ctx.T, ctx.last, g_feat.contiguous(),
                                          g_depth.contiguous(), g_alpha.contiguous(), ex)
-        return (*project_splats_bwd(grad_slot, quats, scales, features, views, binning, ex), None, None)
-
-
-def make_views(cameras: Cameras, dtype: torch.dtype, device) -> ViewBatch:
-    if isinstance(cameras, PerspectiveCameras):
-        ortho = False
-    elif isinstance(cameras, OrthoCameras):
-        ortho = True
-    else:
-        raise TypeError(f"cameras must be PerspectiveCameras or OrthoCameras, got {type(cameras).__name__}")
-    w2c, intr = cameras.view_params(dtype, device)
-    views = ViewBatch(w2c, intr, ortho, int(cameras.width), int(cameras.height), float(cameras.near),
-                      float(cameras.far))
-    if views.num_views * views.tiles_per_view > MAX_TILE_IDS:
-        raise ValueError(f"cameras: {views.num_views} views of {views.tiles_per_view} tiles exceed the sort key")
-    return views
-
-
-def check_surfels(means, quats, scales, opacities, features) -> None:
-    """Shapes, dtypes and devices of the surfel tensors (ValueError / TypeError naming the argument)."""
-    args = {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "features": features}
-    for name, t in args.items():
-        if not isinstance(t, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if means.ndim != 2 or means.shape[1] != 3:
-        raise ValueError(f"means must be (N, 3), got {tuple(means.shape)}")
-    n = means.shape[0]
-    for name, shape in (("quats", (n, 4)), ("scales", (n, 2)), ("opacities", (n,))):
-        if tuple(args[name].shape) != shape:
-            raise ValueError(f"{name} must be {shape} for N={n} surfels, got {tuple(args[name].shape)}")
-    if features.ndim != 2 or features.shape[0] != n or features.shape[1] < 1:
-        raise ValueError(f"features must be (N={n}, C>=1), got {tuple(features.shape)}")
-    if means.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"means must be float32 or float64, got {means.dtype}")
-    for name, t in args.items():
-        if t.dtype != means.dtype:
-            raise TypeError(f"{name} must have the dtype of means ({means.dtype}), got {t.dtype}")
-        if t.device != means.device:
-            raise ValueError(f"{name} must be on the device of means ({means.device}), got {t.device}")
-
-
-def finish_render(feat, dsum, alpha, median) -> RenderOutput:
-    """The twin's normalisation of the depth sum (the kernels do the same per pixel)."""
-    # alpha is 0 or at least 1/255 (the first contributor has T = 1), so the threshold is exact
-    covered = alpha > COVERED
-    depth = torch.where(covered, dsum / torch.where(covered, alpha, torch.ones_like(alpha)), torch.zeros_like(dsum))
-    return RenderOutput(feat, depth, alpha, median)
+        return (*project_splats_bwd(grad_slot, means, quats, scales, opacities, features, views, binning, ex), None,
+                None)
 
 
 def render_surfels(means, quats, scales, opacities, features, cameras: Cameras) -> RenderOutput:
@@ -520,6 +466,4 @@ def render_surfels(means, quats, scales, opacities, features, cameras: Cameras) 
     return RenderOutput(feat, depth, alpha, median)
 
 
-from engine.kernels.surfel_reference import _render_surfels  # noqa: E402  (the twin, re-exported)
-
-__all__ = ["RenderOutput", "render_surfels", "_render_surfels", "PerspectiveCameras", "OrthoCameras"]
+__all__ = ["Cameras", "OrthoCameras", "PerspectiveCameras", "RenderOutput", "render_surfels"]

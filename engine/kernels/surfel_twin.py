@@ -1,9 +1,9 @@
-"""Pure-torch twin of `render_surfels`: the same function, dense over pixels x surfels.
+"""Pure-torch twin of `render_surfels` (engine.kernels.surfel_raster): the same function, dense.
 
 Used by the tests (values and gradients through torch autograd, float64) and as the
-benchmark baseline. Per view it projects every surfel (engine.kernels.surfel_project
-twin), keeps the visible ones in ascending float32 centre depth (stable, so ties keep
-ascending surfel index, as the warp sort does) and composites chunks of pixels against
+benchmark baseline. Per view it projects every surfel (the projection and pixel box of
+engine.kernels.surfel_math, in torch), keeps the visible ones in ascending float32 centre
+depth (stable, so ties keep ascending surfel index, as the warp sort does) and composites chunks of pixels against
 them with cumulative products. With `pixel_block` set, each block of pixels only sees
 the surfels whose pixel box overlaps it (the box covers every alpha >= 1/255, so the
 result is unchanged); without it every visible surfel meets every pixel.
@@ -13,17 +13,76 @@ from __future__ import annotations
 
 import torch
 
+from engine.kernels.surfel_api import RenderOutput, ViewBatch, check_surfels, finish_render, make_views
 from engine.kernels.surfel_cameras import Cameras
-from engine.kernels.surfel_project import (
-    ALPHA_MAX,
-    ALPHA_MIN,
-    GRAZE_COS,
-    LOWPASS,
-    RHO3_MAX,
-    T_MIN,
-    ViewBatch,
-    _project_splats,
-)
+from engine.kernels.surfel_math import ALPHA_MAX, ALPHA_MIN, GRAZE_COS, LOWPASS, QUAT_EPS, RHO3_MAX, T_MIN
+
+
+def _quat_tangents(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    w, x, y, z = q.unbind(-1)
+    r1 = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], dim=-1)
+    r2 = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], dim=-1)
+    return r1, r2
+
+
+def _project_splats(means, quats, scales, opacities, views: ViewBatch):
+    """Twin of the projection: P (V, N, 3, 3) (differentiable), visible (V, N) bool, pixel rect (V, N, 4) int64.
+
+    The rect (col0, row0, col1, row1) is inclusive and clamped to the image; culled entries are invalid.
+    """
+    qn = torch.nn.functional.normalize(quats, dim=-1, eps=QUAT_EPS)
+    r1, r2 = _quat_tangents(qn)
+    rot, t = views.w2c[:, None, :3, :3], views.w2c[:, None, :3, 3]
+    tu = (rot @ (r1 * scales[:, :1])[None, :, :, None])[..., 0]
+    tv = (rot @ (r2 * scales[:, 1:])[None, :, :, None])[..., 0]
+    m = (rot @ means[None, :, :, None])[..., 0] + t
+    P = torch.stack([tu, tv, m], dim=-1)  # (V, N, 3 rows, 3 cols)
+    with torch.no_grad():
+        visible, rect = _splat_pixel_rect(P.detach(), opacities.detach(), views)
+    return P, visible, rect
+
+
+def _homog_row(P: torch.Tensor, ortho: bool) -> torch.Tensor:
+    if ortho:
+        return torch.tensor([0.0, 0.0, 1.0], dtype=P.dtype, device=P.device).expand(P.shape[:-2] + (3,))
+    return P[..., 2, :]
+
+
+def _splat_pixel_rect(P, opacities, views: ViewBatch):
+    mz = P[..., 2, 2]
+    o = opacities[None].expand_as(mz)
+    ok = (mz > views.near) & (mz < views.far) & (o * 255.0 > 1.0)
+    r2 = 2.0 * torch.log((255.0 * o).clamp_min(1.0 + 1e-6))
+    ok &= mz - torch.sqrt(r2 * (P[..., 2, 0] ** 2 + P[..., 2, 1] ** 2)) > views.near
+    intr = views.intr[:, None, :]
+    wr = _homog_row(P, views.ortho)
+    m0 = intr[..., 0:1] * P[..., 0, :] + intr[..., 2:3] * wr
+    m1 = intr[..., 1:2] * P[..., 1, :] + intr[..., 3:4] * wr
+    ir2 = 1.0 / r2
+    c22 = wr[..., 0] ** 2 + wr[..., 1] ** 2 - wr[..., 2] ** 2 * ir2
+    c22 = torch.where(ok, c22, -torch.ones_like(c22))
+    c00 = m0[..., 0] ** 2 + m0[..., 1] ** 2 - m0[..., 2] ** 2 * ir2
+    c11 = m1[..., 0] ** 2 + m1[..., 1] ** 2 - m1[..., 2] ** 2 * ir2
+    c02 = m0[..., 0] * wr[..., 0] + m0[..., 1] * wr[..., 1] - m0[..., 2] * wr[..., 2] * ir2
+    c12 = m1[..., 0] * wr[..., 0] + m1[..., 1] * wr[..., 1] - m1[..., 2] * wr[..., 2] * ir2
+    xc, yc = c02 / c22, c12 / c22
+    hx = torch.sqrt((xc * xc - c00 / c22).clamp_min(0.0))
+    hy = torch.sqrt((yc * yc - c11 / c22).clamp_min(0.0))
+    wz = torch.where(ok, wr[..., 2], torch.ones_like(c22))
+    pcx, pcy = m0[..., 2] / wz, m1[..., 2] / wz
+    rl = torch.sqrt(r2 / LOWPASS)
+    x0 = torch.minimum(xc - hx, pcx - rl) - 1.0
+    x1 = torch.maximum(xc + hx, pcx + rl) + 1.0
+    y0 = torch.minimum(yc - hy, pcy - rl) - 1.0
+    y1 = torch.maximum(yc + hy, pcy + rl) + 1.0
+    ok &= torch.isfinite(x0) & torch.isfinite(x1) & torch.isfinite(y0) & torch.isfinite(y1)
+    w, h = views.width, views.height
+    j0 = torch.ceil((x0 - 0.5).clamp(-1.0, w)).long().clamp_min(0)
+    j1 = torch.floor((x1 - 0.5).clamp(-1.0, w)).long().clamp_max(w - 1)
+    i0 = torch.ceil((y0 - 0.5).clamp(-1.0, h)).long().clamp_min(0)
+    i1 = torch.floor((y1 - 0.5).clamp(-1.0, h)).long().clamp_max(h - 1)
+    ok &= (j0 <= j1) & (i0 <= i1)
+    return ok, torch.stack([j0, i0, j1, i1], dim=-1)
 
 
 def _composite(P, o, f, K, ortho: bool, x, y):
@@ -114,14 +173,12 @@ def _render_views(means, quats, scales, opacities, features, views: ViewBatch, p
 
 
 def _render_surfels(means, quats, scales, opacities, features, cameras: Cameras, *, pixel_block: int | None = None,
-                    max_pairs: int = 1 << 21):
+                    max_pairs: int = 1 << 21) -> RenderOutput:
     """Twin of engine.kernels.surfel_raster.render_surfels; returns the same RenderOutput.
 
     pixel_block: side of the pixel blocks that only see overlapping surfels (None: dense).
     max_pairs: pixel x surfel pairs per dense chunk (memory bound).
     """
-    from engine.kernels.surfel_raster import check_surfels, finish_render, make_views
-
     check_surfels(means, quats, scales, opacities, features)
     views = make_views(cameras, means.dtype, means.device)
     feat, dsum, alpha, median = _render_views(means, quats, scales, opacities, features, views, pixel_block,
