@@ -1,7 +1,7 @@
 """Benchmark of the surfel optimisation: iterations per second and where a step's time goes.
 
 Scenes:
-- synthetic (default): engine.recon.synthetic's procedural road, images rendered from a
+- synthetic (default): benchmarks.road's procedural road, images rendered from a
   truth field; needs only warp, torch, numpy and scipy (the GPU bundle). Reference scale:
   307 m, 5 cm surfels (~1.8 M), 800 x 225 px, six cameras every 0.7 m (~2600 views).
   `--small` shrinks it for a CPU (60 m, 10 cm, 200 x 56 px).
@@ -42,7 +42,7 @@ import torch
 from engine.kernels.surfel_raster import render_surfels
 from engine.recon.config import ReconConfig
 from engine.recon.optimize import Reconstruction, make_reconstruction
-from engine.recon.synthetic import synthetic_road
+from benchmarks.road import synthetic_road
 from engine.recon.views import cull_view
 
 REFERENCE_IT_S = 36.0  # reference implementation, A100, 1.8 M surfels (REFERENCE.md)

@@ -260,8 +260,8 @@ def test_bev_render_of_known_surfels():
 
 
 def test_synthetic_benchmark_scene_and_script(monkeypatch, capsys):
-    """engine.recon.synthetic at toy size, and scripts/bench_recon.py end to end on it."""
-    from engine.recon.synthetic import synthetic_road
+    """benchmarks.road at toy size, and scripts/bench_recon.py end to end on it."""
+    from benchmarks.road import synthetic_road
 
     road = synthetic_road(length=6.0, spacing=0.25, width=64, height=18, frame_step=3.0)
     assert road.views.num_views == 3 * 6 and road.views.num_exposures == 6

@@ -1,4 +1,4 @@
-"""A procedural road scene for benchmarking reconstruction without a simulated world.
+"""A procedural road scene for benchmarking reconstruction without a simulated world (benchmark data only).
 
 Needs only numpy, scipy, torch and warp (the GPU bundle): an S-curved trajectory of
 `length` metres (poses every frame_step metres), the RoGS meshgrid along it, a "truth"
