@@ -11,7 +11,7 @@ import torch
 
 from engine.recon import losses as L
 from engine.recon.bev import render_bev
-from engine.recon.config import ReconConfig
+from engine.recon.config import ReconConfig, StepEngine
 from engine.recon.field import build_surfel_grid
 from engine.recon.model import MASK_CLASS, SurfelModel
 from engine.recon.optimize import make_reconstruction, optimise, save_checkpoint
@@ -112,9 +112,11 @@ def test_cull_view_keeps_the_ground_box_ahead(road):
 
 
 def test_static_cull_equals_exact(road):
-    """The sync-free padded culling (CUDA's default) renders and steps like the exact one."""
-    exact = make_reconstruction(road.poses, road.views, CFG, static_cull=False)
-    static = make_reconstruction(road.poses, road.views, CFG, static_cull=True)
+    """The sync-free padded culling (CUDA's default) renders and steps like the exact one (the former engine;
+    tests/test_recon_fused.py covers the fused one's cull table)."""
+    cfg = dataclasses.replace(CFG, engine=StepEngine(fused=False))
+    exact = make_reconstruction(road.poses, road.views, cfg, static_cull=False)
+    static = make_reconstruction(road.poses, road.views, cfg, static_cull=True)
     assert exact.cull_capacity is None and static.cull_capacity % 1024 == 0
     counts = [len(cull_view(exact.model.xy, road.views, i, CFG.cull_ahead, CFG.cull_behind, CFG.cull_width))
               for i in range(road.views.num_views)]

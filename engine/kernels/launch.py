@@ -44,6 +44,15 @@ def cuda_available() -> bool:
     return any(d.startswith("cuda") for d in available_devices())
 
 
+def wp_float(dtype: torch.dtype):
+    """The warp scalar type of a float32 / float64 torch dtype (TypeError otherwise)."""
+    if dtype == torch.float32:
+        return wp.float32
+    if dtype == torch.float64:
+        return wp.float64
+    raise TypeError(f"warp kernels here need float32 or float64 tensors, got {dtype}")
+
+
 def device_of(t: torch.Tensor) -> wp.context.Device:
     """The warp device of a tensor (cached per torch device)."""
     dev = _DEVICES.get(t.device)

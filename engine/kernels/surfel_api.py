@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import torch
 
-from engine.kernels.launch import StructArgs, desc
+from engine.kernels.launch import StructArgs, desc, wp_float
 from engine.kernels.surfel_cameras import Cameras, OrthoCameras, PerspectiveCameras
-from engine.kernels.surfel_math import ALPHA_MIN, TILE, splat_funcs, wp_float
+from engine.kernels.surfel_math import ALPHA_MIN, TILE, splat_funcs
 
 MAX_TILE_IDS = 2**31 - 1  # tile id must fit the upper half of an int64 sort key
 COVERED = 0.5 * ALPHA_MIN  # alpha is 0 or >= 1/255 (the first contributor has T = 1): depth is defined above

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 import torch
 import warp as wp
 
-from engine.kernels.launch import Launcher, StructArgs, desc, desc2d, exec_of
+from engine.kernels.launch import Launcher, StructArgs, desc, desc2d, exec_of, wp_float
 from engine.kernels.surfel_api import ViewBatch, surfel_args
-from engine.kernels.surfel_math import REC, splat_funcs, wp_float
+from engine.kernels.surfel_math import REC, splat_funcs
 from engine.kernels.surfel_project import count_tiles, emit_keys
 
 CAPACITY_SLACK = 1.25  # key buffers are sized 25 % above the last count of the same camera setup
@@ -155,7 +155,8 @@ _READBACK: dict[tuple, list] = {}  # (device, stream) -> free (pinned int32, war
 _DEFERRED = threading.local()  # .checks: the KeyCheck list of an active deferred_key_checks()
 
 
-def _round_capacity(n: int) -> int:
+def round_capacity(n: int) -> int:
+    """The key buffer size for a count of n: CAPACITY_SLACK above it, in whole CAPACITY_ROUND blocks."""
     return max(CAPACITY_ROUND, -(-int(n * CAPACITY_SLACK) // CAPACITY_ROUND) * CAPACITY_ROUND)
 
 
@@ -163,12 +164,18 @@ def remember_capacity(config: tuple, num_keys: int, capacity: int) -> None:
     """After a call of `capacity` that needed `num_keys`: grow past an overflow, shrink when less than
     half is used; otherwise keep (no reallocation churn)."""
     if num_keys > capacity or 2 * num_keys < capacity:
-        _KEY_CAPACITY[config] = _round_capacity(num_keys)
+        _KEY_CAPACITY[config] = round_capacity(num_keys)
 
 
 def key_capacity(config: tuple) -> int | None:
     """The key buffer size the next binning of this camera configuration uses (None: not seen yet)."""
     return _KEY_CAPACITY.get(config)
+
+
+def reserve_capacity(config: tuple, capacity: int) -> None:
+    """Make the next binnings of this camera configuration use at least `capacity` keys (whole blocks)."""
+    blocks = -(-int(capacity) // CAPACITY_ROUND) * CAPACITY_ROUND
+    _KEY_CAPACITY[config] = max(_KEY_CAPACITY.get(config, 0), blocks)
 
 
 @contextlib.contextmanager
@@ -193,7 +200,7 @@ def _sort_buffers(device, stream, capacity: int, tdev):
     key = (str(device), stream.cuda_stream if stream is not None else 0)
     buf = _SORT_SCRATCH.get(key)
     if buf is None or buf[0].shape[0] < 2 * capacity:
-        n = 2 * _round_capacity(capacity)
+        n = 2 * round_capacity(capacity)
         keys = torch.empty(n, dtype=torch.int64, device=tdev)
         values = torch.empty(n, dtype=torch.int32, device=tdev)
         buf = (keys, values, wp.from_torch(keys, requires_grad=False), wp.from_torch(values, requires_grad=False))
@@ -266,7 +273,7 @@ def bin_splats(means, quats, scales, opacities, features, views: ViewBatch, *, e
     else:  # one host sync: sizes the buffers exactly
         num_keys = int(offsets[-1].item()) if V * N > 0 else 0
         capacity = num_keys
-        _KEY_CAPACITY[config] = _round_capacity(num_keys)
+        _KEY_CAPACITY[config] = round_capacity(num_keys)
     stride = REC + -(-C // 4)
     rows = max(capacity, 1)
     rec = torch.empty((rows * stride, 4), dtype=tdt, device=tdev)

@@ -32,7 +32,6 @@ import functools
 from dataclasses import dataclass
 from typing import Any
 
-import torch
 import warp as wp
 
 TILE = 16  # pixels per tile side; one CUDA block of 256 threads rasterises one tile
@@ -47,14 +46,6 @@ CUT_MARGIN = 1e-3  # rho beyond 2 ln(255 o) + margin is rejected before exp: sur
 AUX = 5  # per-splat constants: opacity, grazing threshold, projected centre x, y, rho cut-off
 REC = 5  # splat record = 5 x vec4: rect (col0, row0, col1, row1), P (9), opacity, graze, cut, cx, cy, 0, 0
 # (key-ordered records append the surfel's features, padded to whole vec4: rec_stride = REC + ceil(C / 4))
-
-
-def wp_float(dtype: torch.dtype):
-    if dtype == torch.float32:
-        return wp.float32
-    if dtype == torch.float64:
-        return wp.float64
-    raise TypeError(f"surfel kernels need float32 or float64, got {dtype}")
 
 
 def _native_load4(F):

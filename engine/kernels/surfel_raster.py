@@ -34,11 +34,11 @@ import torch
 import warp as wp
 from torch.autograd.function import once_differentiable
 
-from engine.kernels.launch import Launcher, StructArgs, desc, exec_of
+from engine.kernels.launch import Launcher, StructArgs, desc, exec_of, wp_float
 from engine.kernels.surfel_api import COVERED, RenderOutput, ViewBatch, check_surfels, make_views, surfel_args
 from engine.kernels.surfel_binning import Binning, bin_splats, grad_width
 from engine.kernels.surfel_cameras import Cameras, OrthoCameras, PerspectiveCameras
-from engine.kernels.surfel_math import ALPHA_MIN, REC, T_MIN, TILE, splat_funcs, wp_float
+from engine.kernels.surfel_math import ALPHA_MIN, REC, T_MIN, TILE, splat_funcs
 
 
 _ANY_SNIPPET = """

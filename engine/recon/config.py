@@ -9,10 +9,27 @@ learning rates per Adam step. Defaults follow the reference implementation
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, fields
-
+from dataclasses import dataclass, field, fields
 
 _KEYED_WHEN_SET = {"image_width": 0, "crop_top": 0.0}  # field -> its no-op default (ReconConfig.optimisation_dict)
+
+
+@dataclass(frozen=True)
+class StepEngine:
+    """How a step is computed, not what: the engines agree up to float rounding, so these switches stay out
+    of the cache key (as the device does). Hydra: recon.engine.*."""
+
+    fused: bool = True  # the step's glue as fused warp kernels (engine.recon.fused); False: the former torch ops
+    cuda_graph: bool = True  # CUDA: replay the fused step as a CUDA graph per reconstruction (engine.recon.graph)
+    graph_warmup: int = 3  # eager steps before the capture (optimiser state, key capacity, kernel loads)
+    cull_table_mib: int = 2048  # culled index lists of every view precomputed when they fit in this many MiB
+
+    def __post_init__(self) -> None:
+        for name in ("graph_warmup", "cull_table_mib"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "graph_warmup" else 0):
+                raise ValueError(f"recon.engine.{name}: must be an int >= {1 if name == 'graph_warmup' else 0}, "
+                                 f"got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -79,6 +96,7 @@ class ReconConfig:
     group_distance: float = 20.0
     max_trips: int = 50
     splits: tuple[str, ...] = ("train", "val")  # which splits a run reconstructs
+    engine: StepEngine = field(default_factory=StepEngine)  # how steps run (not in the cache key)
 
     def __post_init__(self) -> None:
         for f in fields(self):  # OmegaConf hands lists for tuple fields
@@ -127,7 +145,7 @@ class ReconConfig:
         The bev_* fields only change the renders made from the optimised field, so a BEV at
         another resolution or threshold reuses the optimisation (mapping.labels.reconstruct).
         """
-        skip = {"checkpoint_every", "log_every", "multi_trip", "group_distance", "max_trips", "splits"}
+        skip = {"checkpoint_every", "log_every", "multi_trip", "group_distance", "max_trips", "splits", "engine"}
         out = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip and not k.startswith("bev_")}
         # fields added after caches existed enter the key only when they change something, so those caches stay valid
         for k, unset in _KEYED_WHEN_SET.items():

@@ -22,21 +22,38 @@ from __future__ import annotations
 import math
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from engine.kernels.surfel_cameras import PerspectiveCameras
 from engine.kernels.surfel_raster import render_surfels
+from engine.recon import fused as FU
 from engine.recon import losses as L
 from engine.recon.config import ReconConfig
 from engine.recon.field import SurfelGrid, build_surfel_grid
+from engine.recon.graph import StepGraph
 from engine.recon.model import Exposure, SurfelModel, camera_extent
-from engine.recon.views import ReconViews, box_capacity, cull_view, cull_view_static, lidar_targets
+from engine.recon.views import ReconViews, _row, box_capacity, cull_table, cull_view, cull_view_static, lidar_targets
 
 LOSS_NAMES = ("total", "rgb", "semantic", "smooth", "lidar")
 EMA = 0.9  # running-loss decay of the progress bar
 MIN_EXTENT = 1.0  # metres: a parked car's views still move z
+
+
+@dataclass(frozen=True)
+class StepInputs:
+    """What a step reads of its view: fixed shapes when culled through a padded list (a CUDA graph's inputs)."""
+
+    idx: torch.Tensor  # (M,) int32 culled surfel indices, padding after `count`
+    count: torch.Tensor  # (1,) int32 number of real entries
+    camera: PerspectiveCameras  # the view (one camera)
+    image: torch.Tensor  # (H, W, 3) uint8
+    seg: torch.Tensor  # (H, W) uint8 road classes
+    exposure_a: torch.Tensor  # (3,) the view's exposure parameters (differentiable rows of Exposure)
+    exposure_b: torch.Tensor
 
 
 class Reconstruction:
@@ -46,7 +63,9 @@ class Reconstruction:
                  lidar_z: np.ndarray | None = None, lidar_has: np.ndarray | None = None,
                  static_cull: bool | None = None):
         """static_cull: cull into a fixed-size, padded index list (no host sync per step, so the host
-        can queue steps ahead of the GPU); default on CUDA. The renders are the same either way."""
+        can queue steps ahead of the GPU); default on CUDA. The renders are the same either way. The
+        fused engine looks every view's cull up in a table built here when it fits (cfg.engine.cull_table_mib):
+        exact rows without a host sync, or padded rows for a CUDA graph; static_cull then has no effect."""
         if not isinstance(cfg, ReconConfig):
             raise TypeError(f"cfg must be a ReconConfig, got {type(cfg).__name__}")
         dev = model.z.device
@@ -65,8 +84,15 @@ class Reconstruction:
             self.lidar_has = torch.as_tensor(lidar_has, dtype=torch.float32, device=dev)
         self.extent = max(camera_extent(views.cam_centres), MIN_EXTENT)
         static = dev.type == "cuda" if static_cull is None else static_cull
-        self.cull_capacity = box_capacity(model.xy, views, cfg.cull_ahead, cfg.cull_behind, cfg.cull_width) \
-            if static else None
+        eng = cfg.engine
+        box = (cfg.cull_ahead, cfg.cull_behind, cfg.cull_width)
+        graph = dev.type == "cuda" and eng.fused and eng.cuda_graph
+        self.cull = cull_table(model.xy, views, *box, eng.cull_table_mib * 2**20) if eng.fused else None
+        self.cull_capacity = None  # the padded list's length, or None: exact culling
+        if self.cull is not None:
+            self.cull_capacity = self.cull.capacity
+        elif static or graph:
+            self.cull_capacity = box_capacity(model.xy, views, *box)
         self.total_steps = cfg.epochs * views.num_views
         self.step_index = 0
         self.ema = torch.zeros(len(LOSS_NAMES), dtype=torch.float32, device=dev)
@@ -76,9 +102,12 @@ class Reconstruction:
                   ("opacity", m.opacity_logits, cfg.lr_opacity), ("scale", m.log_scales, cfg.lr_scale),
                   ("rotation", m.quats, cfg.lr_rotation), ("z", m.z, self.z_lr(0)),
                   ("exposure_a", self.exposure.a, cfg.lr_exposure), ("exposure_b", self.exposure.b, cfg.lr_exposure)]
-        # fused: one elementwise kernel per group (CPU and CUDA), several times faster than the per-tensor loop
+        # fused: one elementwise kernel per group (CPU and CUDA), several times faster than the per-tensor loop;
+        # capturable (CUDA) only lets a CUDA graph capture the step, the eager update is the same
         self.optimizer = torch.optim.Adam([{"params": [p], "lr": lr, "name": name} for name, p, lr in groups],
-                                          eps=cfg.adam_eps, fused=True)
+                                          eps=cfg.adam_eps, fused=True, capturable=dev.type == "cuda")
+        self._exposure_ids = torch.tensor(views.exposure, dtype=torch.long).to(dev)
+        self.graph = StepGraph(self) if graph else None  # captures the step after cfg.engine.graph_warmup steps
 
     def z_lr(self, step: int) -> float:
         c = self.cfg
@@ -96,6 +125,57 @@ class Reconstruction:
 
     def view_losses(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(total loss, (5,) detached [total, rgb, semantic, smooth, lidar]) of view i."""
+        if self.cfg.engine.fused:
+            return self.fused_losses(self.step_inputs(i))
+        return self.torch_losses(i)
+
+    def step_inputs(self, i: int | torch.Tensor) -> StepInputs:
+        """View i's inputs to the fused step; i a Python int, or a (1,) int64 device tensor (then everything has
+        fixed shapes and no host sync: the CUDA graph's path)."""
+        c, m, v = self.cfg, self.model, self.views
+        dev = m.z.device
+        if self.cull is not None:
+            if isinstance(i, int):  # the row's real entries only (their count is known on the host)
+                idx, count = self.cull.idx[i, : self.cull.host_counts[i]], self.cull.counts[i : i + 1]
+            else:
+                idx, count = _row(self.cull.idx, i), self.cull.counts.index_select(0, i)
+        elif self.cull_capacity is None:
+            idx = cull_view(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width).to(torch.int32)
+            count = torch.full((1,), idx.shape[0], dtype=torch.int32, device=dev)
+        else:
+            idx64, valid = cull_view_static(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width,
+                                            self.cull_capacity)
+            idx, count = idx64.to(torch.int32), valid.sum(dtype=torch.int32).reshape(1)
+        if isinstance(i, int):
+            cam = v.camera(i, c.near, c.far)
+            e = v.exposure[i]
+            ea, eb = self.exposure.a[e], self.exposure.b[e]
+        else:
+            cam = PerspectiveCameras(v.intrinsics.index_select(0, i), v.world_to_cam.index_select(0, i), v.width,
+                                     v.height, c.near, c.far)
+            e = self._exposure_ids.index_select(0, i)
+            ea, eb = self.exposure.a.index_select(0, e)[0], self.exposure.b.index_select(0, e)[0]
+        return StepInputs(idx, count, cam, _row(v.images, i), _row(v.segs, i), ea, eb)
+
+    def fused_losses(self, inp: StepInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """view_losses of the fused engine (engine.recon.fused), from step_inputs."""
+        c, m = self.cfg, self.model
+        lz, lh = (self.lidar_z, self.lidar_has) if self.use_lidar else (None, None)
+        *render_in, z_sums = FU.step_inputs(m.z, m.quats, m.log_scales, m.opacity_logits, m.rgb_logits,
+                                            m.class_logits, m.xy, inp.idx, inp.count, m.neighbours, lz, lh)
+        out = render_surfels(*render_in, inp.camera)
+        feat, depth, alpha = out.features[0], out.depth[0], out.alpha[0]
+        mask = L.loss_mask(depth, inp.seg, c.depth_min, c.depth_max, c.open_px) * (alpha.detach() > c.loss_min_alpha)
+        sums = FU.pixel_losses(feat, alpha, inp.exposure_a, inp.exposure_b, mask, inp.image, inp.seg,
+                               c.coverage_normalised)
+        n = mask.sum()
+        rgb, sem = sums[0] / (3.0 * n).clamp_min(1.0), sums[1] / n.clamp_min(1.0)
+        smooth, lidar = z_sums[0], z_sums[1]
+        total = c.rgb_weight * rgb + c.semantic_weight * sem + c.smooth_weight * smooth + c.lidar_weight * lidar
+        return total, torch.stack([total, rgb, sem, smooth, lidar]).detach()
+
+    def torch_losses(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """view_losses of the former engine: torch ops around the renderer (StepEngine.fused = False)."""
         c, m, v = self.cfg, self.model, self.views
         if self.cull_capacity is None:
             idx, valid = cull_view(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width), None
@@ -116,7 +196,19 @@ class Reconstruction:
         return total, torch.stack([total, rgb, sem, smooth, lidar]).detach()
 
     def step(self, i: int) -> torch.Tensor:
-        """One Adam step on view i; returns the (5,) detached losses (with static culling: no host sync)."""
+        """One Adam step on view i; returns the (5,) detached losses (with static culling: no host sync;
+        with a CUDA graph one, for the graph's key-overflow check)."""
+        if self.graph is None:
+            return self._eager_step(i)
+        if self.step_index >= self.cfg.engine.graph_warmup and self.graph.error is None:
+            parts = self.graph.step(i, self.z_lr(self.step_index))
+            if parts is not None:
+                self.step_index += 1
+                return parts
+        with self.graph.eager():
+            return self._eager_step(i)
+
+    def _eager_step(self, i: int) -> torch.Tensor:
         for g in self.optimizer.param_groups:
             if g["name"] == "z":
                 g["lr"] = self.z_lr(self.step_index)
@@ -124,13 +216,18 @@ class Reconstruction:
         total.backward()
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
-        self.ema = parts if self.step_index == 0 else EMA * self.ema + (1 - EMA) * parts
+        # in place: a captured step graph updates this tensor
+        self.ema.copy_(parts if self.step_index == 0 else EMA * self.ema + (1 - EMA) * parts)
         self.step_index += 1
         return parts
 
     def state_dict(self) -> dict:
+        opt = self.optimizer.state_dict()
+        for g in opt["param_groups"]:  # a graph's z rate is a device tensor: store the number
+            if isinstance(g["lr"], torch.Tensor):
+                g["lr"] = float(g["lr"])
         return {"step": self.step_index, "model": self.model.state_dict(), "exposure": self.exposure.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "ema": self.ema, "config": self.cfg.optimisation_dict(),
+                "optimizer": opt, "ema": self.ema, "config": self.cfg.optimisation_dict(),
                 "num_surfels": self.model.num_surfels, "num_views": self.views.num_views}
 
     def load_state_dict(self, state: dict, where: str = "checkpoint") -> None:
@@ -141,9 +238,14 @@ class Reconstruction:
                                  f"expected {mine!r})")
         self.model.load_state_dict(state["model"])
         self.exposure.load_state_dict(state["exposure"])
+        capturable = [g["capturable"] for g in self.optimizer.param_groups]
         self.optimizer.load_state_dict(state["optimizer"])
-        self.ema = state["ema"].to(self.model.z.device)
+        for g, cap in zip(self.optimizer.param_groups, capturable):  # this process's choice, not the writer's
+            g["capturable"] = cap
+        self.ema.copy_(state["ema"])
         self.step_index = int(state["step"])
+        if self.graph is not None:  # the optimiser's state tensors were replaced: capture again
+            self.graph.graph = None
 
 
 def make_reconstruction(ego_to_world: np.ndarray, views: ReconViews, cfg: ReconConfig,

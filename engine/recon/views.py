@@ -136,9 +136,15 @@ def make_views(images: np.ndarray, segs: np.ndarray, intrinsics: np.ndarray, cam
     )
 
 
-def _box(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind: float, width: float) -> torch.Tensor:
-    rel = xy - views.cam_xy[i]
-    f = views.cam_forward[i]
+def _row(t: torch.Tensor, i: int | torch.Tensor) -> torch.Tensor:
+    """Row i of t; i a Python int or a (1,) int64 device tensor (no host sync: CUDA graph capture)."""
+    return t[i] if isinstance(i, int) else t.index_select(0, i)[0]
+
+
+def _box(xy: torch.Tensor, views: ReconViews, i: int | torch.Tensor, ahead: float, behind: float,
+         width: float) -> torch.Tensor:
+    rel = xy - _row(views.cam_xy, i)
+    f = _row(views.cam_forward, i)
     along = rel @ f
     across = rel[:, 1] * f[0] - rel[:, 0] * f[1]
     return (along > -behind) & (along < ahead) & (across.abs() < 0.5 * width)
@@ -149,11 +155,12 @@ def cull_view(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind:
     return torch.nonzero(_box(xy, views, i, ahead, behind, width)).squeeze(1)
 
 
-def cull_view_static(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, behind: float, width: float,
-                     capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
+def cull_view_static(xy: torch.Tensor, views: ReconViews, i: int | torch.Tensor, ahead: float, behind: float,
+                     width: float, capacity: int) -> tuple[torch.Tensor, torch.Tensor]:
     """cull_view without the host sync: ((capacity,) int64 indices, (capacity,) bool valid).
 
-    The first entries are cull_view's indices in the same order; the rest are padding
+    i: a view index, or a (1,) int64 device tensor holding one. The first entries are
+    cull_view's indices in the same order; the rest are padding
     (valid False; entry k holds surfel k mod N). capacity must be at least the box's surfel
     count (box_capacity), else surfels are silently dropped.
 
@@ -169,11 +176,43 @@ def cull_view_static(xy: torch.Tensor, views: ReconViews, i: int, ahead: float, 
     return torch.where(valid, idx, pad), valid
 
 
+def box_counts(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float, width: float) -> list[int]:
+    """The ground-box surfel count of every view (one host sync per view)."""
+    return [int(_box(xy, views, i, ahead, behind, width).sum()) for i in range(views.num_views)]
+
+
 def box_capacity(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float, width: float,
-                 multiple: int = 1024) -> int:
+                 multiple: int = 1024, counts: list[int] | None = None) -> int:
     """The largest ground-box surfel count over all views (xy is fixed), rounded up to `multiple`."""
-    most = max(int(_box(xy, views, i, ahead, behind, width).sum()) for i in range(views.num_views))
+    most = max(counts if counts is not None else box_counts(xy, views, ahead, behind, width))
     return max(multiple, -(-most // multiple) * multiple)
+
+
+@dataclass(frozen=True)
+class CullTable:
+    """Every view's culled surfel indices, computed once (xy is fixed): a step only looks its row up."""
+
+    idx: torch.Tensor  # (V, capacity) int32: view i's cull_view indices (same order), then padding (0)
+    counts: torch.Tensor  # (V,) int32 on the device: the number of real entries of each row
+    host_counts: tuple[int, ...]  # the same counts on the host
+
+    @property
+    def capacity(self) -> int:
+        return int(self.idx.shape[1])
+
+
+def cull_table(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float, width: float,
+               max_bytes: int, multiple: int = 1024) -> CullTable | None:
+    """The CullTable of these views, or None if it would take more than max_bytes (then cull per step)."""
+    counts = box_counts(xy, views, ahead, behind, width)
+    capacity = box_capacity(xy, views, ahead, behind, width, multiple, counts)
+    if views.num_views * capacity * 4 > max_bytes:
+        return None
+    idx = torch.zeros((views.num_views, capacity), dtype=torch.int32, device=xy.device)
+    for i, n in enumerate(counts):
+        idx[i, :n] = cull_view(xy, views, i, ahead, behind, width)
+    dev_counts = torch.tensor(counts, dtype=torch.int32).to(xy.device)
+    return CullTable(idx, dev_counts, tuple(counts))
 
 
 def lidar_targets(surfel_xy: np.ndarray, points: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
