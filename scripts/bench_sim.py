@@ -27,7 +27,7 @@ import time
 import numpy as np
 import warp as wp
 
-from engine.kernels.launch import init_warp
+from engine.kernels.device import init_warp
 from engine.sim.scene import GroundSurface, Lighting, TriangleMeshes
 from engine.sim.simulator import SensorSimulator
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 
-from engine.kernels.launch import available_devices  # noqa: E402
+from engine.kernels.device import available_devices  # noqa: E402
 
 DEVICES = available_devices()
 

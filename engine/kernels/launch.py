@@ -14,34 +14,16 @@ at launch, so callers pass tensors whose dtype and shape match the kernel argume
 
 from __future__ import annotations
 
-import functools
-import os
 import threading
 
 import torch
 import warp as wp
 
+from engine.kernels.device import init_warp
+
 _DEVICES: dict[torch.device, wp.context.Device] = {}
 _STREAMS: dict[tuple[int, int], wp.Stream] = {}
 _ARRAY_T = None
-
-
-@functools.cache
-def init_warp() -> None:
-    """Initialise warp once, quietly unless WARP_VERBOSE is set."""
-    if not os.environ.get("WARP_VERBOSE"):
-        wp.config.log_level = wp.LOG_WARNING
-    wp.init()
-
-
-def available_devices() -> list[str]:
-    """Warp device names usable here: 'cpu' always, then every CUDA device."""
-    init_warp()
-    return [str(d) for d in wp.get_devices()]
-
-
-def cuda_available() -> bool:
-    return any(d.startswith("cuda") for d in available_devices())
 
 
 def wp_float(dtype: torch.dtype):

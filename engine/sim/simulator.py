@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from engine.kernels.launch import init_warp
+from engine.kernels.device import init_warp
 from engine.sim.camera import CameraFrame, check_cameras, launch_cameras
 from engine.sim.lidar import beam_directions, check_lidar, launch_lidar
 from engine.sim.raycast import (

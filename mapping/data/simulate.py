@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from engine.kernels.launch import cuda_available
+from engine.kernels.device import cuda_available
 from engine.sim.simulator import SensorSimulator
 from mapping.data.io import (
     atomic_directory, atomic_write_json, config_hash, exclusive_lock, write_array, write_depth, write_image,
