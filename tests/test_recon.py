@@ -206,15 +206,15 @@ def test_checkpoint_resume_equals_uninterrupted_and_is_deterministic(road, tmp_p
     optimise(again, progress=False)
     ckpt = tmp_path / "ckpt.pt"
     part = make_reconstruction(road.poses, road.views, cfg)
-    assert optimise(part, ckpt, stop_after=17, progress=False)["steps"] == 17  # mid-epoch, between checkpoints
+    assert optimise(part, ckpt, stop_after=17, progress=False).steps == 17  # mid-epoch, between checkpoints
     resumed = make_reconstruction(road.poses, road.views, cfg)
-    assert optimise(resumed, ckpt, progress=False)["steps"] == stats["steps"] - 17
+    assert optimise(resumed, ckpt, progress=False).steps == stats.steps - 17
     ref = _params(straight)
     for name, other in (("rerun", again), ("resumed", resumed)):
         got = _params(other)
         for k, v in ref.items():
             assert torch.equal(v, got[k]), f"{name}: {k} differs"
-    assert resumed.step_index == straight.step_index == stats["steps"]
+    assert resumed.step_index == straight.step_index == stats.steps
     assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temporary file
 
 

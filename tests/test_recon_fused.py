@@ -179,3 +179,22 @@ def test_fused_cull_paths_agree(road):
     # padding entries add zeros to the z sums: a longer reduction, rounding-level differences only
     torch.testing.assert_close(runs["static"][0], runs["exact"][0], rtol=1e-6, atol=1e-8)
     torch.testing.assert_close(runs["static"][1], runs["exact"][1], rtol=1e-6, atol=1e-7)
+
+
+def test_optimise_many_equals_one_at_a_time(road):
+    """Interleaved reconstructions (the label pipeline's groups in flight) step exactly as each one alone."""
+    from engine.recon.optimize import optimise, optimise_many
+
+    cfg = ReconConfig(spacing=0.25, radius=4.0, epochs=1, cull_ahead=25.0)
+    cfgs = [cfg, dataclasses.replace(cfg, seed=3, epochs=2)]  # another view order, twice the steps
+    alone = [make_reconstruction(road.poses, road.views, c) for c in cfgs]
+    stats_alone = [optimise(r, progress=False) for r in alone]
+    together = [make_reconstruction(road.poses, road.views, c) for c in cfgs]
+    stats = optimise_many(together, progress=False)
+    assert [s.steps for s in stats] == [s.steps for s in stats_alone] == [24, 48]
+    assert [s.concurrent for s in stats] == [2, 2] and stats_alone[0].concurrent == 1
+    for a, b in zip(alone, together):
+        for k, v in a.model.state_dict().items():
+            assert torch.equal(v, b.model.state_dict()[k]), k
+    assert stats[0].to_json()["losses"] == stats_alone[0].to_json()["losses"]
+    assert type(stats[0]).from_json(stats[0].to_json()) == stats[0]

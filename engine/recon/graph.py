@@ -117,22 +117,35 @@ class StepGraph:
         self.graph = None  # the next launch captures with a grown capacity
         return False
 
-    def step(self, i: int, lr: float) -> torch.Tensor | None:
-        """One step of view i at z rate lr; None if no graph could be captured (self.error says why)."""
+    def start(self, i: int, lr: float) -> bool:
+        """Queue the step of view i at z rate lr (capturing first if needed); False if no graph could be
+        captured (self.error says why: the steps stay eager)."""
+        if self.graph is None and not self._try_capture():
+            return False
+        self._launch(i, lr)
+        return True
+
+    def end(self, i: int, lr: float) -> torch.Tensor | None:
+        """Wait for the started step; on overflow grow the key buffers, capture again and redo it.
+        Returns its (5,) losses, or None if capturing again failed (then run the step eagerly)."""
         for _ in range(MAX_RECAPTURES):
-            if self.graph is None:
-                try:
-                    self._capture()
-                except Exception as e:  # noqa: BLE001 (any capture failure: stay eager, say why once)
-                    self.error = f"{type(e).__name__}: {e}"
-                    warnings.warn(f"CUDA graph capture of the reconstruction step failed, steps stay eager: "
-                                  f"{self.error}", RuntimeWarning, stacklevel=3)
-                    self._restore()
-                    return None
-            self._launch(i, lr)
             if self._finish():
                 return self.parts.clone()
+            if not self._try_capture():
+                return None
+            self._launch(i, lr)
         raise RuntimeError(f"view {i}: tile keys overflowed {MAX_RECAPTURES} captures in a row")
+
+    def _try_capture(self) -> bool:
+        try:
+            self._capture()
+            return True
+        except Exception as e:  # noqa: BLE001 (any capture failure: stay eager, say why once)
+            self.error = f"{type(e).__name__}: {e}"
+            warnings.warn(f"CUDA graph capture of the reconstruction step failed, steps stay eager: {self.error}",
+                          RuntimeWarning, stacklevel=3)
+            self._restore()
+            return False
 
     def _restore(self) -> None:
         """After a failed capture: the optimiser as the eager steps expect it."""

@@ -108,6 +108,7 @@ class Reconstruction:
                                           eps=cfg.adam_eps, fused=True, capturable=dev.type == "cuda")
         self._exposure_ids = torch.tensor(views.exposure, dtype=torch.long).to(dev)
         self.graph = StepGraph(self) if graph else None  # captures the step after cfg.engine.graph_warmup steps
+        self._started: tuple[int, torch.Tensor | None] | None = None  # (view, eager losses) between start / end
 
     def z_lr(self, step: int) -> float:
         c = self.cfg
@@ -198,15 +199,39 @@ class Reconstruction:
     def step(self, i: int) -> torch.Tensor:
         """One Adam step on view i; returns the (5,) detached losses (with static culling: no host sync;
         with a CUDA graph one, for the graph's key-overflow check)."""
-        if self.graph is None:
-            return self._eager_step(i)
-        if self.step_index >= self.cfg.engine.graph_warmup and self.graph.error is None:
-            parts = self.graph.step(i, self.z_lr(self.step_index))
-            if parts is not None:
-                self.step_index += 1
-                return parts
-        with self.graph.eager():
-            return self._eager_step(i)
+        self.start_step(i)
+        return self.end_step()
+
+    def start_step(self, i: int) -> None:
+        """Queue the step on view i (a CUDA graph replays on its own stream; other steps run here and now).
+        end_step finishes it: several reconstructions' steps can be in flight between the two."""
+        if self._started is not None:
+            raise RuntimeError("start_step: the previous step was not ended")
+        g = self.graph
+        if g is not None and self.step_index >= self.cfg.engine.graph_warmup and g.error is None:
+            if g.start(i, self.z_lr(self.step_index)):
+                self._started = (i, None)
+                return
+        if g is None:
+            self._started = (i, self._eager_step(i))
+        else:
+            with g.eager():
+                self._started = (i, self._eager_step(i))
+
+    def end_step(self) -> torch.Tensor:
+        """Finish the started step; its (5,) detached losses."""
+        if self._started is None:
+            raise RuntimeError("end_step: no step was started")
+        i, parts = self._started
+        self._started = None
+        if parts is not None:
+            return parts
+        parts = self.graph.end(i, self.z_lr(self.step_index))
+        if parts is None:  # the graph broke down (capturing again failed): this step runs eagerly
+            with self.graph.eager():
+                return self._eager_step(i)
+        self.step_index += 1
+        return parts
 
     def _eager_step(self, i: int) -> torch.Tensor:
         for g in self.optimizer.param_groups:
@@ -287,37 +312,125 @@ def load_checkpoint(path: str | os.PathLike, recon: Reconstruction) -> None:
     recon.load_state_dict(state, where=str(path))
 
 
+@dataclass(frozen=True)
+class OptimiseStats:
+    """What one reconstruction's optimise / optimise_many call did (JSON: its fields, losses by name)."""
+
+    steps: int  # steps run by this call (0 when resumed at the end)
+    seconds: float  # wall clock from the call's start to this reconstruction's last step
+    it_per_s: float  # steps / seconds
+    losses: dict[str, float]  # running losses at the end, by LOSS_NAMES
+    concurrent: int = 1  # reconstructions optimised together in the call (their steps interleaved)
+    step_graph: str = "off"  # "captured" (the fused step replayed as a CUDA graph), "off", or why capturing failed
+
+    def to_json(self) -> dict:
+        return {"steps": self.steps, "seconds": self.seconds, "it_per_s": self.it_per_s, "losses": dict(self.losses),
+                "concurrent": self.concurrent, "step_graph": self.step_graph}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "OptimiseStats":
+        """From to_json's dict (records written before `concurrent` / `step_graph` existed read as 1 / "off")."""
+        return cls(int(d["steps"]), float(d["seconds"]), float(d["it_per_s"]),
+                   {str(k): float(v) for k, v in d["losses"].items()}, int(d.get("concurrent", 1)),
+                   str(d.get("step_graph", "off")))
+
+
+def _graph_state(recon: Reconstruction) -> str:
+    g = recon.graph
+    if g is None:
+        return "off"
+    if g.error is not None:
+        return f"failed: {g.error}"
+    return "captured" if g.captures else "off"
+
+
 def optimise(recon: Reconstruction, checkpoint: str | os.PathLike | None = None, *, stop_after: int | None = None,
-             progress: bool = True, desc: str = "recon") -> dict:
+             progress: bool = True, desc: str = "recon") -> OptimiseStats:
     """Run (or resume, from `checkpoint` when it exists) the optimisation to its last step.
 
     stop_after: end after this many steps of this call (an interruption, for tests and
-    time-boxed jobs), checkpointing first. Returns {steps, seconds, it_per_s, losses}.
+    time-boxed jobs), checkpointing first.
+    """
+    return optimise_many([recon], [checkpoint], stop_after=stop_after, progress=progress, desc=desc)[0]
+
+
+class OptimiseRun:
+    """One reconstruction's optimisation as rounds of one step each (optimise_many and the label pipeline's
+    groups in flight): load the checkpoint, start / end steps, checkpoint, finish with its stats."""
+
+    def __init__(self, recon: Reconstruction, checkpoint: str | os.PathLike | None = None,
+                 stop_after: int | None = None):
+        self.recon, self.checkpoint, self.stop_after = recon, checkpoint, stop_after
+        if checkpoint is not None and Path(checkpoint).is_file():
+            load_checkpoint(checkpoint, recon)
+        self.done, self.seconds = 0, 0.0
+        self._t0 = time.perf_counter()
+
+    @property
+    def running(self) -> bool:
+        r = self.recon
+        return r.step_index < r.total_steps and (self.stop_after is None or self.done < self.stop_after)
+
+    def start(self) -> None:
+        r = self.recon
+        epoch, k = divmod(r.step_index, r.views.num_views)
+        r.start_step(r.order(epoch)[k])
+
+    def end(self) -> None:
+        r = self.recon
+        r.end_step()
+        self.done += 1
+        if self.checkpoint is not None and r.step_index % r.cfg.checkpoint_every == 0:
+            save_checkpoint(self.checkpoint, r)
+
+    def finish(self, concurrent: int = 1) -> OptimiseStats:
+        """After the last step: synchronise, checkpoint, and the stats of this run."""
+        r = self.recon
+        _synchronize(r)
+        self.seconds = time.perf_counter() - self._t0 if self.done else 0.0
+        if self.checkpoint is not None and self.done:
+            save_checkpoint(self.checkpoint, r)
+        return OptimiseStats(self.done, self.seconds, self.done / self.seconds if self.seconds > 0 else 0.0,
+                             dict(zip(LOSS_NAMES, r.ema.tolist())), concurrent, _graph_state(r))
+
+
+def optimise_many(recons: list[Reconstruction], checkpoints: list | None = None, *, stop_after: int | None = None,
+                  progress: bool = True, desc: str = "recon") -> list[OptimiseStats]:
+    """optimise() for several reconstructions at once, their steps interleaved: each round starts one step of
+    every unfinished reconstruction, then ends them (CUDA graphs replay on their own streams, so small
+    views of several groups share the GPU). Each reconstruction runs exactly the steps it runs alone.
+
+    checkpoints: one path (or None) per reconstruction; stop_after: steps per reconstruction in this call.
     """
     from tqdm import tqdm  # only the loop needs it; the GPU bundle's benchmark drives Reconstruction.step
 
-    if checkpoint is not None and Path(checkpoint).is_file():
-        load_checkpoint(checkpoint, recon)
-    cfg, views = recon.cfg, recon.views
-    start = recon.step_index
-    bar = tqdm(total=recon.total_steps, initial=start, desc=desc, unit="it", disable=not progress, leave=False)
-    t0, done = time.perf_counter(), 0
+    checkpoints = list(checkpoints) if checkpoints is not None else [None] * len(recons)
+    if len(checkpoints) != len(recons):
+        raise ValueError(f"checkpoints: one per reconstruction ({len(recons)}), got {len(checkpoints)}")
+    runs = [OptimiseRun(r, ck, stop_after) for r, ck in zip(recons, checkpoints)]
+    bar = tqdm(total=sum(r.total_steps for r in recons), initial=sum(r.step_index for r in recons), desc=desc,
+               unit="it", disable=not progress, leave=False)
+    stats: list[OptimiseStats | None] = [None] * len(runs)
+    active = [j for j, run in enumerate(runs) if run.running]
     try:
-        while recon.step_index < recon.total_steps and (stop_after is None or done < stop_after):
-            epoch, k = divmod(recon.step_index, views.num_views)
-            recon.step(recon.order(epoch)[k])
-            done += 1
-            bar.update(1)
-            if recon.step_index % cfg.log_every == 0:
-                bar.set_postfix({n: f"{x:.4g}" for n, x in zip(LOSS_NAMES, recon.ema.tolist())}, refresh=False)
-            if checkpoint is not None and recon.step_index % cfg.checkpoint_every == 0:
-                save_checkpoint(checkpoint, recon)
+        while active:
+            for j in active:
+                runs[j].start()
+            for j in active:
+                runs[j].end()
+                bar.update(1)
+                r = recons[j]
+                if len(runs) == 1 and r.step_index % r.cfg.log_every == 0:
+                    bar.set_postfix({n: f"{x:.4g}" for n, x in zip(LOSS_NAMES, r.ema.tolist())}, refresh=False)
+            for j in active:
+                if not runs[j].running:
+                    stats[j] = runs[j].finish(len(runs))
+            active = [j for j in active if stats[j] is None]
     finally:
         bar.close()
-    if views.device.type == "cuda":
-        torch.cuda.synchronize(views.device)
-    seconds = time.perf_counter() - t0
-    if checkpoint is not None and done:
-        save_checkpoint(checkpoint, recon)
-    return {"steps": done, "seconds": seconds, "it_per_s": done / seconds if seconds > 0 else 0.0,
-            "losses": dict(zip(LOSS_NAMES, recon.ema.tolist()))}
+    return [s if s is not None else run.finish(len(runs)) for s, run in zip(stats, runs)]
+
+
+def _synchronize(recon: Reconstruction) -> None:
+    if recon.views.device.type == "cuda":
+        torch.cuda.synchronize(recon.views.device)
