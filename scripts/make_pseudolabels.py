@@ -5,6 +5,7 @@
     python scripts/make_pseudolabels.py recon=cpu             # the CPU preset (10 cm surfels)
     python scripts/make_pseudolabels.py -m hydra/launcher=joblib labels.num_shards=2 labels.shard=0,1
     python scripts/make_pseudolabels.py -m +sweep=s1 recon=cpu   # Tab. S1 (conf/sweep/s1.yaml)
+    python scripts/make_pseudolabels.py device=cuda labels=gpu    # a GPU: groups in flight, post-processing workers
     python scripts/make_pseudolabels.py source=nuscenes nuscenes.dataroot=/data/nuscenes \
         nuscenes.train_scenes=geo_train.txt nuscenes.val_scenes=geo_val.txt segmenter=mask2former segmenter.model=...
                                                               # a nuScenes dataset (README, conf/source/nuscenes.yaml)
@@ -13,22 +14,8 @@ Every stage is cached under data_root; a rerun resumes. A new recon.bev_resoluti
 re-renders the BEVs from the stored surfel fields, a new post config only re-runs the
 post-processing. The process that completes the store prints the pseudo-labels' Chamfer
 AP against the GT (full range and observed area) and writes `label_eval.json` into its
-Hydra run directory (atomically; mapping.labels.pipeline.label_eval), with the fields:
-
-    version              1
-    store, world         the label store folder and the world folder
-    mode                 single_trip | multi_trip
-    overrides            the run's Hydra task overrides
-    grid                 the label grid {x_range, y_range, resolution} (m, m/px)
-    ap                   {<split>|all: {full, observed: ChamferApResult.to_dict() (mAP, AP per class and
-                         threshold, num_gt, num_pred, ...), coverage: {n, mean, median, p95, min, max}}}
-    keyframes            {token: {split, group, coverage, post_s, post_cpu_s}}
-    timings              groups {group: {trips, num_keyframes, segment_s, load_s, optimise_s, optimise_steps,
-                         it_per_s, bev_s, bev_per_keyframe_s, post_s, post_cpu_s, total_s, num_surfels,
-                         num_views, peak_memory_mib, device}}, post_per_keyframe_s and
-                         post_cpu_per_keyframe_s {n, mean, median, p95, min, max}, group_total_s (same),
-                         total_s (sum over groups)
-    markdown             the AP tables as printed
+Hydra run directory (atomically): the record mapping.labels.records.LabelEval (AP per split,
+coverage and stage times per keyframe and group, and wall_s, this process's elapsed time).
 
 Timings are those recorded when each stage ran (a cached stage keeps its first run's
 seconds; segment_s is ~0 for a group whose trips an earlier run had segmented); wall
@@ -37,6 +24,7 @@ clock, except the post_cpu_* process CPU times. `+threads=N` sets torch's CPU th
 writes no label_eval.json.
 """
 
+import time
 from pathlib import Path
 
 import hydra
@@ -49,6 +37,7 @@ from mapping.data.source import SourceConfig
 from mapping.data.synthetic.config import WorldConfig
 from mapping.labels.pipeline import LabelsConfig
 from mapping.labels.post import PostConfig
+from mapping.labels.records import LabelEval
 from mapping.semantics.segmenters import SegmenterConfig
 
 register_configs()
@@ -60,11 +49,12 @@ def source_config(cfg: DictConfig) -> SourceConfig:
     return to_dataclass(cfg.source, SourceConfig) if "source" in cfg else SourceConfig()
 
 
-def generate(cfg: DictConfig, out_dir: str | Path | None = None, overrides=()) -> dict | None:
+def generate(cfg: DictConfig, out_dir: str | Path | None = None, overrides=()) -> LabelEval | None:
     """Build (or reuse) the store of cfg and score it; write label_eval.json into out_dir.
 
     Returns the report, or None for a shard that leaves the store unfinished.
     """
+    t0 = time.perf_counter()
     from mapping.data.io import atomic_write_json  # noqa: PLC0415 (heavy imports)
     from mapping.data.simulate import resolve_device  # noqa: PLC0415
     from mapping.data.source import open_source  # noqa: PLC0415
@@ -86,12 +76,13 @@ def generate(cfg: DictConfig, out_dir: str | Path | None = None, overrides=()) -
     if labels is None:
         print("shard done; other shards are still running")
         return None
-    report = label_eval(labels, store, overrides)
-    cov = report["ap"]["all"]["coverage"]
-    print(f"label store {labels.root}: {cov['n']} keyframes, mean coverage {cov['mean']:.3f}")
-    print(report["markdown"])
+    report = label_eval(labels, store, overrides, wall_s=time.perf_counter() - t0)
+    cov = report.ap["all"].coverage
+    print(f"label store {labels.root}: {cov.n} keyframes, mean coverage {cov.mean or 0.0:.3f}; "
+          f"{report.timings.wall_s:.1f} s in this run")
+    print(report.markdown)
     if out_dir is not None:
-        atomic_write_json(Path(out_dir) / LABEL_EVAL_FILE, report)
+        atomic_write_json(Path(out_dir) / LABEL_EVAL_FILE, report.to_json())
         print(f"wrote {Path(out_dir) / LABEL_EVAL_FILE}")
     return report
 

@@ -21,13 +21,13 @@ from omegaconf import DictConfig
 
 from engine.recon.config import ReconConfig
 from mapping.configs import register_configs, to_dataclass
-from mapping.conventions import BevGrid
 from mapping.data.io import atomic_write_json
 from mapping.data.simulate import resolve_device, simulate_world
 from mapping.data.store import WorldStore
 from mapping.data.synthetic import WorldConfig, build_location
 from mapping.eval.recon import crop, score_results, true_bev
 from mapping.labels.reconstruct import recon_root, reconstruct_world
+from mapping.labels.records import StoredBev
 from mapping.semantics.segmenters import SegmenterConfig
 from mapping.viz.recon import plot_bev_panels
 
@@ -35,14 +35,13 @@ register_configs()
 
 
 def _figure(store, res, scene, path) -> None:
-    token, entry = next(iter(res.index["keyframes"].items()))
-    frame = next(f for f in store.trip(res.index["location"], entry["trip"]).frames if f.token == token)
-    g = res.index["grid"]
-    pad = g["pad_px"]
-    grid = BevGrid(tuple(g["x_range"]), tuple(g["y_range"]), g["resolution"])
-    truth, z_true = true_bev(scene, frame.ego_to_world_true, grid)
-    bev = {k: crop(v, pad) for k, v in res.bev(token).items()}
-    plot_bev_panels([(res.index["group"], bev)], truth, z_true, path, title=f"keyframe {token}")
+    token, entry = next(iter(res.keyframes.items()))
+    frame = next(f for f in store.trip(res.field.location, entry.trip).frames if f.token == token)
+    g = res.render.settings.grid
+    truth, z_true = true_bev(scene, frame.ego_to_world_true, g.grid())
+    stored = res.bev(token)
+    bev = {k: crop(getattr(stored, k), g.pad_px) for k in StoredBev.FIELDS}
+    plot_bev_panels([(res.group, bev)], truth, z_true, path, title=f"keyframe {token}")
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
@@ -74,7 +73,7 @@ def main(cfg: DictConfig) -> None:
     summary = score_results(store, results, scene)
     kind = ("multi" if rc.multi_trip else "single") + ("-true-poses" if true_poses else "")
     for res in results:
-        _figure(store, res, scene(res.index["location"]), root / "figures" / f"{res.index['group']}.png")
+        _figure(store, res, scene(res.field.location), root / "figures" / f"{res.group}.png")
     atomic_write_json(root / f"summary-{kind}.json", {"recon": rc, "segmenter": seg, **summary})
     for name, s in {**summary["groups"], **{f"[{k}]": v for k, v in summary["splits"].items()}}.items():
         iou = " ".join(f"{k}={v:.3f}" for k, v in s["iou"].items())

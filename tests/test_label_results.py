@@ -60,7 +60,7 @@ def _no_optimise(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("optimised again")
 
-    monkeypatch.setattr(stage, "optimise", boom)
+    monkeypatch.setattr(stage, "_prepare", boom)
 
 
 def test_render_settings_stay_out_of_the_optimisation_key(world):
@@ -79,20 +79,20 @@ def test_field_is_kept_and_renders_again_identically(world, single, monkeypatch)
     store, root, rc, seg = world
     group, res = single
     assert (res.root / stage.FIELD_FILE).is_file() and not (res.root / "checkpoint.pt").exists()
-    token = sorted(res.index["keyframes"])[0]
+    token = sorted(res.keyframes)[0]
     before = res.bev(token)
-    render_dir = res.root / res.index["render"]
+    render_dir = res.root / res.render.name
     for p in render_dir.iterdir():  # drop the renders: they must come back from field.pt alone
         p.unlink()
     render_dir.rmdir()
     _no_optimise(monkeypatch)
     again = stage.reconstruct_group(store, group, rc, seg, root, progress=False)
-    assert again.index["render"] == res.index["render"] and again.index["keyframes"] == res.index["keyframes"]
+    assert again.render.name == res.render.name and again.keyframes == res.keyframes
     after = again.bev(token)
     for key in ("classes", "observed", "rgb"):
-        np.testing.assert_array_equal(after[key], before[key], err_msg=key)
-    np.testing.assert_allclose(after["height"], before["height"], equal_nan=True)  # same surfels, same render
-    assert again.index["stats"]["steps"] == res.index["stats"]["steps"]  # the optimisation's stats kept
+        np.testing.assert_array_equal(getattr(after, key), getattr(before, key), err_msg=key)
+    np.testing.assert_allclose(after.height, before.height, equal_nan=True)  # same surfels, same render
+    assert again.field == res.field  # the optimisation's record kept
 
 
 def test_new_resolution_re_renders_without_optimising(world, single, monkeypatch):
@@ -101,22 +101,22 @@ def test_new_resolution_re_renders_without_optimising(world, single, monkeypatch
     _no_optimise(monkeypatch)
     coarse_cfg = dataclasses.replace(rc, bev_resolution=0.1)
     coarse = stage.reconstruct_group(store, group, coarse_cfg, seg, root, progress=False)
-    assert coarse.root == res.root and coarse.index["render"] != res.index["render"]
-    assert coarse.index["grid"]["resolution"] == 0.1 and coarse.index["grid"]["pad_px"] == 40
-    assert set(coarse.index["keyframes"]) == set(res.index["keyframes"])
-    for token, entry in coarse.index["keyframes"].items():
+    assert coarse.root == res.root and coarse.render.name != res.render.name
+    assert coarse.render.settings.grid.resolution == 0.1 and coarse.render.settings.grid.pad_px == 40
+    assert set(coarse.keyframes) == set(res.keyframes)
+    for token, entry in coarse.keyframes.items():
         fine, c = res.bev(token), coarse.bev(token)
-        assert c["classes"].shape == (680, 380) and fine["classes"].shape == (1360, 760)
+        assert c.classes.shape == (680, 380) and fine.classes.shape == (1360, 760)
         # the same field seen at half the resolution: a 2x2 block's classes agree with the coarse pixel
         # except along class edges and thin paint (measured: 0.989-0.990 of the observed pixels)
-        both = c["observed"] & fine["observed"][::2, ::2]
-        agree = (c["classes"] == fine["classes"][::2, ::2])[both].mean()
+        both = c.observed & fine.observed[::2, ::2]
+        agree = (c.classes == fine.classes[::2, ::2])[both].mean()
         assert agree > 0.95, (token, agree)
-        assert entry["coverage"] == pytest.approx(res.index["keyframes"][token]["coverage"], abs=0.02)
+        assert entry.coverage == pytest.approx(res.keyframes[token].coverage, abs=0.02)
     # the first render is still there and still reused (its stats may come from the re-render above)
     monkeypatch.setattr(stage, "render_bev", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rendered")))
     first = stage.reconstruct_group(store, group, rc, seg, root, progress=False)
-    assert first.index["render"] == res.index["render"] and first.index["keyframes"] == res.index["keyframes"]
+    assert first.render.name == res.render.name and first.keyframes == res.keyframes
 
 
 def test_label_store_key_covers_render_groups_and_post(world):
@@ -146,7 +146,8 @@ def test_generate_writes_label_eval(world, tmp_path, monkeypatch):
     out = tmp_path / "run"
     report = script.generate(_compose(root), out, ["recon=tiny"])
     written = json.loads((out / script.LABEL_EVAL_FILE).read_text())
-    assert written == json.loads(json.dumps(report))
+    assert written == json.loads(json.dumps(report.to_json()))
+    assert type(report).from_json(written) == report
     labels = pipeline.LabelStore.open(written["store"])
     assert written["mode"] == "single_trip" and written["overrides"] == ["recon=tiny"]
     assert set(written["keyframes"]) == set(labels.tokens) == {s.token for s in store.samples()}
@@ -170,18 +171,18 @@ def test_generate_writes_label_eval(world, tmp_path, monkeypatch):
     _no_optimise(monkeypatch)
     monkeypatch.setattr(stage, "render_bev", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rendered")))
     wide = script.generate(_compose(root, ["post.lane_dilate_px=25"]), tmp_path / "run2")
-    assert wide["store"] != written["store"] and set(wide["keyframes"]) == set(written["keyframes"])
+    assert wide.store != written["store"] and set(wide.keyframes) == set(written["keyframes"])
     assert (tmp_path / "run2" / script.LABEL_EVAL_FILE).is_file()
 
     # the results' figures and tables read these files
     token = sorted(written["keyframes"])[0]
-    viz.figure_6(written, wide, [token], tmp_path / "fig6.png")
+    viz.figure_6(written, wide.to_json(), [token], tmp_path / "fig6.png")
     viz.plot_coverage({"a": [k["coverage"] for k in written["keyframes"].values()]}, tmp_path / "fig5.png")
     assert (tmp_path / "fig6.png").stat().st_size > 10_000 and (tmp_path / "fig5.png").stat().st_size > 5_000
     table = viz.table_1({"single-trip": written})
     assert table.count("| single-trip | train (4) |") == 2
     assert f"**{100 * written['ap']['train']['observed']['mAP']:.1f}**" in table
-    s1 = viz.table_s1({"default": written, "k25": wide}, split="train")
+    s1 = viz.table_s1({"default": written, "k25": wide.to_json()}, split="train")
     assert s1.splitlines()[0] == "| AP | default | k25 |" and len(s1.splitlines()) == 6
 
 

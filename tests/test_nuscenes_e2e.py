@@ -80,12 +80,12 @@ def test_source_config_sets_the_reference_sizes():
 
 def test_pseudolabels_match_the_synthetic_store(ex, labelled):
     report, data_root, out = labelled
-    assert report is not None and json.loads((out / "label_eval.json").read_text())["store"] == report["store"]
+    assert report is not None and json.loads((out / "label_eval.json").read_text())["store"] == report.store
     store = NuScenesStore.open(to_dataclass(_compose(*_overrides(ex, data_root)).nuscenes, NuScenesConfig), data_root)
-    labels = LabelStore.open(report["store"])
-    assert Path(report["store"]).parent.name == store.name  # caches are keyed by the nuScenes store
+    labels = LabelStore.open(report.store)
+    assert Path(report.store).parent.name == store.name  # caches are keyed by the nuScenes store
     assert set(labels.tokens) == {s.token for s in store.samples()}  # sample tokens, both splits
-    assert {k["split"] for k in report["keyframes"].values()} == {"train", "val"}
+    assert {k.split for k in report.keyframes.values()} == {"train", "val"}
     # the same frames through the synthetic store, with the renderer's exact labels (what label_dir reads here)
     seg = _compose("recon=tiny", "segmenter=exact")
     recon, post = to_dataclass(seg.recon, ReconConfig), to_dataclass(seg.post, PostConfig)
@@ -97,7 +97,7 @@ def test_pseudolabels_match_the_synthetic_store(ex, labelled):
         # poses through quaternions, ~1e-15): measured coverage within 2.3e-4, masks differing in <= 0.1 % of cells.
         assert abs(a.coverage - b.coverage) < 0.005 and (a.mask != b.mask).mean() < 0.01, token
         assert 0.05 < a.coverage < 0.5
-    ap = report["ap"]["all"]["observed"]["mAP"]
+    ap = report.ap["all"].observed["mAP"]
     assert 0.0 < ap <= 1.0  # scored against the map expansion's GT
 
 
@@ -107,8 +107,8 @@ def test_export_maptr_with_the_store_tokens(ex, labelled, tmp_path):
                    "maptr.min_coverage=0.0")  # fmt: skip
     _script("export_maptr").main.__wrapped__(cfg)
     train, meta = read_info_file(tmp_path / "nuscenes_map_infos_temporal_train.pkl")
-    labels = LabelStore.open(report["store"])
-    assert meta["pseudo_labels"]["store"] == report["store"] and meta["pseudo_labels"]["unlabelled"] == 0
+    labels = LabelStore.open(report.store)
+    assert meta["pseudo_labels"]["store"] == report.store and meta["pseudo_labels"]["unlabelled"] == 0
     assert len(train) == 2 and all(i["token"] in labels for i in train)  # geo_train.txt's scene, every keyframe
     for info in train:
         assert (tmp_path / info["pseudo_mask_path"]).is_file()
@@ -126,9 +126,9 @@ def test_train_script_on_nuscenes(ex, labelled):
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     log = run.stderr + run.stdout
-    assert f"pseudo-labels (single-trip): reusing the complete store {report['store']}" in log
+    assert f"pseudo-labels (single-trip): reusing the complete store {report.store}" in log
     out = json.loads((data_root / "runs" / "singletrip" / "report.json").read_text())
     assert out["steps"] == 2 and out["config"]["source"]["kind"] == "nuscenes"  # geo_train.txt: 2 keyframes
-    assert out["config"]["resolved"]["label_store"] == report["store"]
+    assert out["config"]["resolved"]["label_store"] == report.store
     assert [r["mode"] for r in out["evals"][-1]["results"]] == ["full", "observed"]  # val labelled: observed AP
     assert np.isfinite(out["evals"][-1]["results"][0]["mAP"])

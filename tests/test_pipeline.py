@@ -34,8 +34,8 @@ def test_shards_fill_one_store_and_resume(setup, monkeypatch):
     import mapping.labels.pipeline as pipeline
 
     calls = []
-    real = pipeline._label_group
-    monkeypatch.setattr(pipeline, "_label_group", lambda *a: (calls.append(a[2].name), real(*a))[1])
+    real = pipeline._marker  # made once per group whose labels this process writes
+    monkeypatch.setattr(pipeline, "_marker", lambda *a: (calls.append(a[0].name), real(*a))[1])
     first = make_pseudolabels(store, recon, seg, post, root, LabelsConfig(0, 2), progress=False)
     assert first is None and len(calls) == 1  # one of the two trips; the other shard is missing
     out = label_store_root(store, recon, seg, post, root)
@@ -68,6 +68,24 @@ def test_store_is_scored_against_gt(setup):
 def test_shard_config_validated():
     with pytest.raises(ValueError, match="labels.shard"):
         LabelsConfig(shard=2, num_shards=2)
+    with pytest.raises(ValueError, match="labels.post_workers"):
+        LabelsConfig(post_workers=-1)
+
+
+def test_overlapped_stages_write_the_same_store(setup, tmp_path):
+    """Groups in flight, BEV writer threads and post-processing processes: the same labels as one at a time."""
+    store, recon, seg, post, root = setup
+    ref = make_pseudolabels(store, recon, seg, post, root, progress=False)
+    lab = make_pseudolabels(store, recon, seg, post, tmp_path, LabelsConfig(concurrent_groups=2, post_workers=2,
+                                                                           io_workers=2), progress=False)
+    assert lab.root.name == ref.root.name and set(lab.tokens) == set(ref.tokens)
+    for t in ref.tokens:
+        assert (lab.root / f"{t}.npz").read_bytes() == (ref.root / f"{t}.npz").read_bytes(), t
+    import mapping.labels.pipeline as pipeline
+
+    markers = pipeline.group_markers(lab)
+    assert [m.field_stats.optimise.concurrent for m in markers] == [2, 2]
+    assert all(m.post_cpu_seconds and set(m.post_cpu_seconds) == set(m.coverage) for m in markers)
 
 
 def test_joblib_multirun_over_shards(tmp_path):

@@ -90,17 +90,20 @@ def test_group_folder_and_renders(world, single):
     group, res = single
     padded = pseudo_label_grid().padded(PSEUDO_LABEL_PAD_PX)
     trip = store.trip(group.location, group.trips[0])
-    assert set(res.index["keyframes"]) == {f.token for f in trip.keyframes}
+    assert set(res.keyframes) == {f.token for f in trip.keyframes}
     assert not (res.root / "checkpoint.pt").exists()
-    stats = res.index["stats"]
-    assert stats["steps"] == rc.epochs * len(trip.frames) * len(trip.cameras) and stats["lidar"]
-    for token, entry in res.index["keyframes"].items():
+    stats = res.field.stats
+    assert stats.optimise.steps == rc.epochs * len(trip.frames) * len(trip.cameras) and stats.lidar
+    # field.json and index.json are what the records write
+    assert stage.read_json(res.root / "field.json") == res.field.to_json()
+    assert stage.read_json(res.root / res.render.name / "index.json") == res.render.to_json()
+    for token, entry in res.keyframes.items():
         bev = res.bev(token)
-        assert bev["classes"].shape == padded.shape and bev["rgb"].shape == (*padded.shape, 3)
-        inner = bev["observed"][PSEUDO_LABEL_PAD_PX:-PSEUDO_LABEL_PAD_PX, PSEUDO_LABEL_PAD_PX:-PSEUDO_LABEL_PAD_PX]
-        assert entry["coverage"] == pytest.approx(inner.mean()) and 0.05 < entry["coverage"] < 0.5
-        assert (bev["classes"][~bev["observed"]] == RoadClass.MASK).all()
-        assert np.isfinite(bev["height"][bev["observed"]]).all()
+        assert bev.classes.shape == padded.shape and bev.rgb.shape == (*padded.shape, 3)
+        inner = bev.observed[PSEUDO_LABEL_PAD_PX:-PSEUDO_LABEL_PAD_PX, PSEUDO_LABEL_PAD_PX:-PSEUDO_LABEL_PAD_PX]
+        assert entry.coverage == pytest.approx(inner.mean()) and 0.05 < entry.coverage < 0.5
+        assert (bev.classes[~bev.observed] == RoadClass.MASK).all()
+        assert np.isfinite(bev.height[bev.observed]).all()
 
 
 def test_finished_group_is_reused(world, single, monkeypatch):
@@ -110,9 +113,9 @@ def test_finished_group_is_reused(world, single, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("optimised again")
 
-    monkeypatch.setattr(stage, "optimise", boom)
+    monkeypatch.setattr(stage, "_prepare", boom)
     again = stage.reconstruct_group(store, group, rc, seg, root, progress=False)
-    assert again.index == res.index
+    assert again == res
 
 
 def test_bev_classes_and_height_against_the_truth(world, single):
@@ -130,9 +133,8 @@ def test_multi_trip_covers_more(world, single):
     store, root, rc, seg, _ = world
     group = stage.plan_groups(store, dataclasses.replace(rc, multi_trip=True, group_distance=40.0))[0]
     multi = stage.reconstruct_group(store, group, rc, seg, root, progress=False)
-    assert multi.index["stats"]["num_views"] == sum(
-        len(store.trip(group.location, t).frames) * 6 for t in group.trips)
-    cov = {t: e["coverage"] for t, e in multi.index["keyframes"].items()}
-    solo = single[1].index["keyframes"]
-    assert all(cov[t] >= solo[t]["coverage"] - 0.01 for t in solo)  # the other trip's path adds surfels
-    assert np.mean([cov[t] for t in solo]) > np.mean([e["coverage"] for e in solo.values()])
+    assert multi.field.stats.num_views == sum(len(store.trip(group.location, t).frames) * 6 for t in group.trips)
+    cov = {t: e.coverage for t, e in multi.keyframes.items()}
+    solo = single[1].keyframes
+    assert all(cov[t] >= solo[t].coverage - 0.01 for t in solo)  # the other trip's path adds surfels
+    assert np.mean([cov[t] for t in solo]) > np.mean([e.coverage for e in solo.values()])

@@ -36,6 +36,7 @@ from engine.recon.config import ReconConfig
 from engine.recon.field import SurfelGrid, build_surfel_grid
 from engine.recon.graph import StepGraph
 from engine.recon.model import Exposure, SurfelModel, camera_extent
+from engine.recon.records import OptimiseStats
 from engine.recon.views import ReconViews, _row, box_capacity, cull_table, cull_view, cull_view_static, lidar_targets
 
 LOSS_NAMES = ("total", "rgb", "semantic", "smooth", "lidar")
@@ -312,29 +313,6 @@ def load_checkpoint(path: str | os.PathLike, recon: Reconstruction) -> None:
     recon.load_state_dict(state, where=str(path))
 
 
-@dataclass(frozen=True)
-class OptimiseStats:
-    """What one reconstruction's optimise / optimise_many call did (JSON: its fields, losses by name)."""
-
-    steps: int  # steps run by this call (0 when resumed at the end)
-    seconds: float  # wall clock from the call's start to this reconstruction's last step
-    it_per_s: float  # steps / seconds
-    losses: dict[str, float]  # running losses at the end, by LOSS_NAMES
-    concurrent: int = 1  # reconstructions optimised together in the call (their steps interleaved)
-    step_graph: str = "off"  # "captured" (the fused step replayed as a CUDA graph), "off", or why capturing failed
-
-    def to_json(self) -> dict:
-        return {"steps": self.steps, "seconds": self.seconds, "it_per_s": self.it_per_s, "losses": dict(self.losses),
-                "concurrent": self.concurrent, "step_graph": self.step_graph}
-
-    @classmethod
-    def from_json(cls, d: dict) -> "OptimiseStats":
-        """From to_json's dict (records written before `concurrent` / `step_graph` existed read as 1 / "off")."""
-        return cls(int(d["steps"]), float(d["seconds"]), float(d["it_per_s"]),
-                   {str(k): float(v) for k, v in d["losses"].items()}, int(d.get("concurrent", 1)),
-                   str(d.get("step_graph", "off")))
-
-
 def _graph_state(recon: Reconstruction) -> str:
     g = recon.graph
     if g is None:
@@ -364,7 +342,7 @@ class OptimiseRun:
         if checkpoint is not None and Path(checkpoint).is_file():
             load_checkpoint(checkpoint, recon)
         self.done, self.seconds = 0, 0.0
-        self._t0 = time.perf_counter()
+        self._t0: float | None = None  # the clock starts with the first step (not while waiting to run)
 
     @property
     def running(self) -> bool:
@@ -373,6 +351,8 @@ class OptimiseRun:
 
     def start(self) -> None:
         r = self.recon
+        if self._t0 is None:
+            self._t0 = time.perf_counter()
         epoch, k = divmod(r.step_index, r.views.num_views)
         r.start_step(r.order(epoch)[k])
 
@@ -387,7 +367,7 @@ class OptimiseRun:
         """After the last step: synchronise, checkpoint, and the stats of this run."""
         r = self.recon
         _synchronize(r)
-        self.seconds = time.perf_counter() - self._t0 if self.done else 0.0
+        self.seconds = time.perf_counter() - self._t0 if self.done and self._t0 is not None else 0.0
         if self.checkpoint is not None and self.done:
             save_checkpoint(self.checkpoint, r)
         return OptimiseStats(self.done, self.seconds, self.done / self.seconds if self.seconds > 0 else 0.0,

@@ -24,7 +24,8 @@ from engine.sim.scene import ground_height_at
 from mapping.conventions import ROAD_CLASS_NAMES, BevGrid, RoadClass
 from mapping.data.store import WorldStore
 from mapping.data.synthetic.gt import planar_pose, world_bev_labels
-from mapping.labels.reconstruct import GroupResult, with_poses
+from mapping.labels.reconstruct import with_poses
+from mapping.labels.records import GroupResult
 
 CLASSES = tuple(int(c) for c in RoadClass if c != RoadClass.MASK)
 
@@ -118,24 +119,23 @@ def score_group(store: WorldStore, result: GroupResult, location, scores: ReconS
     ground plane, as engine.recon.field initialises the surfels) on the same cells.
     """
     scores = ReconScores() if scores is None else scores
-    g = result.index["grid"]
-    grid = BevGrid(tuple(g["x_range"]), tuple(g["y_range"]), g["resolution"])
-    pad = int(g["pad_px"])
+    g = result.render.settings.grid
+    grid, pad = g.grid(), g.pad_px
     padded = grid.padded(pad)
-    true_poses = result.index.get("poses") == "true"
-    trips = {t: with_poses(store.trip(result.index["location"], t), true_poses) for t in result.index["trips"]}
+    true_poses = result.field.poses == "true"
+    trips = {t: with_poses(store.trip(result.field.location, t), true_poses) for t in result.field.trips}
     poses = np.concatenate([np.stack([f.ego_to_world for f in t.frames]) for t in trips.values()])
     cells = crop(padded.cell_centres_xy(), pad)
-    for token, entry in result.index["keyframes"].items():
-        frame = next(f for f in trips[entry["trip"]].frames if f.token == token)
+    for token, entry in result.keyframes.items():
+        frame = next(f for f in trips[entry.trip].frames if f.token == token)
         if frame.ego_to_world_true is None:
             raise ValueError(f"{result.root}: keyframe {token} has no true pose; scores need a synthetic world")
         bev = result.bev(token)
         labels, z_true = true_bev(location, frame.ego_to_world_true, grid)
-        obs = crop(bev["observed"], pad)
+        obs = crop(bev.observed, pad)
         rec = planar_pose(frame.ego_to_world)
         z0, _ = nearest_pose_plane_z(poses, cells[obs] @ rec[:2, :2].T + rec[:2, 2])
-        scores.add(crop(bev["classes"], pad), obs, labels, crop(bev["height"], pad)[obs] - z_true[obs],
+        scores.add(crop(bev.classes, pad), obs, labels, crop(bev.height, pad)[obs] - z_true[obs],
                    z0 - z_true[obs])
     return scores
 
@@ -149,10 +149,12 @@ def score_results(store: WorldStore, results: list[GroupResult], build_location)
     scenes, per_split, groups = {}, {}, {}
     split_of = {loc.name: loc.split for loc in store.locations()}
     for res in results:
-        loc = res.index["location"]
+        loc = res.field.location
         if loc not in scenes:
             scenes[loc] = build_location(loc)
         mine = score_group(store, res, scenes[loc])
         per_split.setdefault(split_of[loc], ReconScores()).merge(mine)
-        groups[res.index["group"]] = {**mine.summary(), "stats": res.index["stats"], "trips": res.index["trips"]}
+        stats = {**res.field.stats.to_json(), "bev_seconds": res.render.stats.bev_seconds,
+                 "bev_per_keyframe_s": res.render.stats.bev_per_keyframe_s}
+        groups[res.group] = {**mine.summary(), "stats": stats, "trips": list(res.field.trips)}
     return {"groups": groups, "splits": {s: sc.summary() for s, sc in per_split.items()}}

@@ -5,10 +5,9 @@ the simulated world (mapping.data.simulate), segmentations and reconstructions
 (mapping.labels.segment_cache / reconstruct), and the label store here::
 
     <data_root>/labels/<world folder>/<single_trip|multi_trip>-<hash>/
-        groups/<group>.json       one per reconstruction group, written when its labels are:
-                                  group, trips, coverage {token: m}, post_seconds and
-                                  post_cpu_seconds {token: s} (post-processing wall clock and
-                                  process CPU time), recon {folder, render, stats} of the group
+        groups/<group>.json       one per reconstruction group, written when its labels are
+                                  (mapping.labels.records.GroupMarker: coverage and post-processing
+                                  times per keyframe, the group's reconstruction folder and stats)
         <token>.npz               per keyframe (mapping.labels.store)
         index.json                written last, when every group is done
 
@@ -21,36 +20,54 @@ shard k of n takes groups k, k + n, ... . Several processes (a Hydra multirun ov
 labels.shard with the joblib launcher, or Slurm/Ray launchers) fill one store; the run that
 finds every group done writes the index. A rerun skips finished groups, so an interrupted
 generation resumes where it stopped.
+
+Within a process (LabelsConfig): `concurrent_groups` reconstructions are optimised together
+(mapping.labels.reconstruct.reconstruct_groups), `io_workers` threads write the BEV files, and
+`post_workers` processes post-process finished groups while the next ones reconstruct (each
+worker reads a group's stored BEVs and writes its labels; the marker is written here when
+all are done). The defaults (1, 0, 0) run every stage in turn in this process.
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import dataclasses
-import time
+import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
 
 from engine.recon.config import ReconConfig
 from mapping.data.io import atomic_write_json, config_hash, read_json
 from mapping.data.store import WorldStore
-from mapping.labels.post import PostConfig, postprocess
-from mapping.labels.reconstruct import ReconGroup, bev_grid, plan_groups, recon_root, reconstruct_group, render_settings
-from mapping.labels.store import LabelStore, write_index, write_label
+from mapping.labels.post import PostConfig
+from mapping.labels.post_jobs import PostJob, post_group
+from mapping.labels.reconstruct import ReconGroup, bev_grid, plan_groups, recon_root, reconstruct_groups, render_settings
+from mapping.labels.records import (
+    GroupMarker, GroupResult, GroupTiming, KeyframeEval, LabelEval, LabelTimings, SplitAp, Spread,
+)  # fmt: skip
+from mapping.labels.store import LabelStore, write_index
 from mapping.semantics.segmenters import SegmenterConfig
 
 
 @dataclass(frozen=True)
 class LabelsConfig:
-    """Hydra group `labels`: which shard of the groups this process labels."""
+    """Hydra group `labels`: which shard of the groups this process labels, and how it overlaps its stages."""
 
     shard: int = 0
     num_shards: int = 1
+    concurrent_groups: int = 1  # reconstructions optimised together (GPU: small views share the device)
+    post_workers: int = 0  # processes post-processing finished groups meanwhile (0: in this process, in turn)
+    io_workers: int = 0  # threads writing BEV files (0: in this thread)
 
     def __post_init__(self) -> None:
         if self.num_shards < 1:
             raise ValueError(f"labels.num_shards: must be >= 1, got {self.num_shards}")
         if not 0 <= self.shard < self.num_shards:
             raise ValueError(f"labels.shard: must be in [0, {self.num_shards}), got {self.shard}")
+        for name, least in (("concurrent_groups", 1), ("post_workers", 0), ("io_workers", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise ValueError(f"labels.{name}: must be an int >= {least}, got {v!r}")
 
 
 def label_store_root(store: WorldStore, recon_cfg: ReconConfig, seg_cfg: SegmenterConfig, post_cfg: PostConfig,
@@ -59,29 +76,29 @@ def label_store_root(store: WorldStore, recon_cfg: ReconConfig, seg_cfg: Segment
     mode = "multi_trip" if recon_cfg.multi_trip else "single_trip"
     recon = recon_root(store, recon_cfg, seg_cfg, data_root).name
     grid, pad_px = bev_grid(recon_cfg)
-    digest = config_hash({"recon": recon, "render": render_settings(recon_cfg, grid, pad_px),
+    digest = config_hash({"recon": recon, "render": render_settings(recon_cfg, grid, pad_px).to_json(),
                           "groups": sorted(g.name for g in plan_groups(store, recon_cfg)),
                           "post": dataclasses.asdict(post_cfg)})
     return Path(data_root) / "labels" / store.name / f"{mode}-{digest}"
 
 
-def _label_group(root: Path, store: WorldStore, group: ReconGroup, recon_cfg, seg_cfg, post_cfg, data_root,
-                 device, progress) -> dict:
-    """Reconstruct (or reuse) the group, post-process its keyframes; returns the group marker's content."""
+def _post_job(root: Path, result: GroupResult, recon_cfg: ReconConfig, post_cfg: PostConfig) -> PostJob:
     grid, pad_px = bev_grid(recon_cfg)
-    result = reconstruct_group(store, group, recon_cfg, seg_cfg, data_root, device=device, progress=progress)
-    coverage, seconds, cpu = {}, {}, {}
-    for token in sorted(result.index["keyframes"]):
-        bev = result.bev(token)
-        t0, c0 = time.perf_counter(), time.process_time()
-        label = postprocess(bev["classes"], bev["observed"], post_cfg, grid, pad_px)
-        seconds[token] = time.perf_counter() - t0
-        cpu[token] = time.process_time() - c0  # steadier than the wall clock on a shared machine
-        write_label(root, token, label, grid)
-        coverage[token] = float(label.coverage)
-    recon = {"folder": str(result.root), "render": result.index["render"], "stats": result.index["stats"]}
-    return {"group": group.name, "trips": list(group.trips), "coverage": coverage, "post_seconds": seconds,
-            "post_cpu_seconds": cpu, "recon": recon}
+    files = tuple((t, result.root / result.keyframes[t].file) for t in sorted(result.keyframes))
+    return PostJob(root, files, post_cfg, grid, pad_px)
+
+
+def _marker(group: ReconGroup, result: GroupResult, post: tuple[dict, dict, dict]) -> GroupMarker:
+    coverage, seconds, cpu = post
+    return GroupMarker(group.name, tuple(group.trips), coverage, seconds, cpu, str(result.root), result.render.name,
+                       result.field.stats, result.render.stats)
+
+
+def _post_pool(workers: int) -> cf.Executor | None:
+    if workers == 0:
+        return None
+    # spawn: the workers do not inherit this process's CUDA context or warp state
+    return cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
 
 
 def make_pseudolabels(store: WorldStore, recon_cfg: ReconConfig, seg_cfg: SegmenterConfig, post_cfg: PostConfig,
@@ -94,12 +111,31 @@ def make_pseudolabels(store: WorldStore, recon_cfg: ReconConfig, seg_cfg: Segmen
     groups = plan_groups(store, recon_cfg)
     if not groups:
         raise ValueError(f"recon.splits {recon_cfg.splits}: no trips to label in {store.root}")
-    for group in groups[labels.shard :: labels.num_shards]:
-        marker = root / "groups" / f"{group.name}.json"
-        if marker.is_file():
-            continue
-        atomic_write_json(marker, _label_group(root, store, group, recon_cfg, seg_cfg, post_cfg, data_root, device,
-                                               progress))
+    todo = [g for g in groups[labels.shard :: labels.num_shards] if not (root / "groups" / f"{g.name}.json").is_file()]
+    by_name = {g.name: g for g in todo}
+    pool = _post_pool(labels.post_workers)
+    pending: list[tuple[ReconGroup, GroupResult, cf.Future]] = []
+
+    def write_marker(group, result, post) -> None:
+        atomic_write_json(root / "groups" / f"{group.name}.json", _marker(group, result, post).to_json())
+
+    try:
+        for result in reconstruct_groups(store, todo, recon_cfg, seg_cfg, data_root, device, progress,
+                                         concurrent=labels.concurrent_groups, io_workers=labels.io_workers):
+            group = by_name[result.group]
+            job = _post_job(root, result, recon_cfg, post_cfg)
+            if pool is None:
+                write_marker(group, result, post_group(job))
+                continue
+            pending.append((group, result, pool.submit(post_group, job)))
+            for item in [p for p in pending if p[2].done()]:  # markers of groups finished meanwhile
+                pending.remove(item)
+                write_marker(item[0], item[1], item[2].result())
+        for group, result, fut in pending:
+            write_marker(group, result, fut.result())
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     markers = [root / "groups" / f"{g.name}.json" for g in groups]
     if not all(m.is_file() for m in markers):
         return None
@@ -110,9 +146,9 @@ def make_pseudolabels(store: WorldStore, recon_cfg: ReconConfig, seg_cfg: Segmen
     return LabelStore.open(root)
 
 
-def group_markers(labels: LabelStore) -> list[dict]:
-    """The groups/<group>.json markers of a complete store (coverage, post_seconds, recon stats), by name."""
-    return [read_json(p) for p in sorted((Path(labels.root) / "groups").glob("*.json"))]
+def group_markers(labels: LabelStore) -> list[GroupMarker]:
+    """The groups/<group>.json markers of a complete store (coverage, post-processing times, recon stats), by name."""
+    return [GroupMarker.from_json(read_json(p), str(p)) for p in sorted((Path(labels.root) / "groups").glob("*.json"))]
 
 
 def evaluate_label_store(labels: LabelStore, store: WorldStore, split: str | None = None) -> dict:
@@ -137,62 +173,29 @@ def evaluate_label_store(labels: LabelStore, store: WorldStore, split: str | Non
     }
 
 
-def _spread(values) -> dict[str, float]:
-    import numpy as np  # noqa: PLC0415
+def label_eval(labels: LabelStore, store: WorldStore, overrides=(), wall_s: float | None = None) -> LabelEval:
+    """The record of a run's label_eval.json: AP per split, per-keyframe coverage, stage times.
 
-    v = np.asarray(list(values), dtype=np.float64)
-    if not v.size:
-        return {"n": 0}
-    return {"n": int(v.size), "mean": float(v.mean()), "median": float(np.median(v)),
-            "p95": float(np.quantile(v, 0.95)), "min": float(v.min()), "max": float(v.max())}
-
-
-def _group_timing(marker: dict) -> dict:
-    """Seconds of one group's stages as recorded when each ran (cached stages keep their first run's time)."""
-    st = marker["recon"]["stats"]
-    post = marker.get("post_seconds", {})
-    t = {"trips": marker["trips"], "num_keyframes": len(marker["coverage"]),
-         "segment_s": st.get("segment_seconds"), "load_s": st.get("load_seconds"), "optimise_s": st.get("seconds"),
-         "optimise_steps": st.get("steps"), "it_per_s": st.get("it_per_s"), "bev_s": st.get("bev_seconds"),
-         "bev_per_keyframe_s": st.get("bev_per_keyframe_s"), "post_s": sum(post.values()),
-         "post_cpu_s": sum(marker.get("post_cpu_seconds", {}).values()) if "post_cpu_seconds" in marker else None,
-         "num_surfels": st.get("num_surfels"), "num_views": st.get("num_views"),
-         "peak_memory_mib": st.get("peak_memory_mib"), "device": st.get("device")}
-    t["total_s"] = sum(t[k] or 0.0 for k in ("segment_s", "load_s", "optimise_s", "bev_s", "post_s"))
-    return t
-
-
-def label_eval(labels: LabelStore, store: WorldStore, overrides=()) -> dict:
-    """The content of a run's label_eval.json (fields: scripts/make_pseudolabels.py)."""
+    wall_s: the run's own elapsed time, when the caller measured it (the stage times are those
+    recorded when each stage ran, cached ones included).
+    """
     from mapping.eval.chamfer_ap import markdown_table  # noqa: PLC0415
 
     splits = sorted({loc.split for loc in store.locations()})  # one samples() call per split, not per location
     split_of = {s.token: split for split in splits for s in store.samples(split)}
     markers = group_markers(labels)
-    groups = {m["group"]: _group_timing(m) for m in markers}
     keyframes = {}
     for m in markers:
-        for token, cov in m["coverage"].items():
-            keyframes[token] = {"split": split_of.get(token), "group": m["group"], "coverage": cov,
-                                "post_s": m.get("post_seconds", {}).get(token),
-                                "post_cpu_s": m.get("post_cpu_seconds", {}).get(token)}
+        cpu = m.post_cpu_seconds or {}
+        for token, cov in m.coverage.items():
+            keyframes[token] = KeyframeEval(split_of.get(token), m.group, cov, m.post_seconds.get(token), cpu.get(token))
     ap, tables = {}, []
-    for split in sorted({v["split"] for v in keyframes.values()} - {None}) + ["all"]:
+    for split in sorted({k.split for k in keyframes.values()} - {None}) + ["all"]:
         ev = evaluate_label_store(labels, store, None if split == "all" else split)
-        ap[split] = {"full": ev["full"].to_dict(), "observed": ev["observed"].to_dict(),
-                     "coverage": _spread(ev["coverage"].values())}
+        ap[split] = SplitAp(ev["full"].to_dict(), ev["observed"].to_dict(), Spread.of(ev["coverage"].values()))
         tables.append(f"{split}:\n" + markdown_table([ev["full"], ev["observed"]]))
-    posts = [k["post_s"] for k in keyframes.values() if k["post_s"] is not None]
-    posts_cpu = [k["post_cpu_s"] for k in keyframes.values() if k["post_cpu_s"] is not None]
-    return {
-        "version": 1, "store": str(labels.root), "world": str(store.root),
-        "mode": labels.root.name.rsplit("-", 1)[0], "overrides": list(overrides),
-        "grid": {"x_range": list(labels.grid.x_range), "y_range": list(labels.grid.y_range),
-                 "resolution": labels.grid.resolution},
-        "ap": ap, "keyframes": keyframes,
-        "timings": {"groups": groups, "post_per_keyframe_s": _spread(posts),
-                    "post_cpu_per_keyframe_s": _spread(posts_cpu),
-                    "group_total_s": _spread(g["total_s"] for g in groups.values()),
-                    "total_s": sum(g["total_s"] for g in groups.values())},
-        "markdown": "\n\n".join(tables),
-    }
+    timings = LabelTimings({m.group: GroupTiming.of(m) for m in markers},
+                           Spread.of(k.post_s for k in keyframes.values() if k.post_s is not None),
+                           Spread.of(k.post_cpu_s for k in keyframes.values() if k.post_cpu_s is not None), wall_s)
+    return LabelEval(str(labels.root), str(store.root), labels.root.name.rsplit("-", 1)[0], tuple(overrides),
+                     labels.grid, ap, keyframes, timings, "\n\n".join(tables))

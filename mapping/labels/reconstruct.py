@@ -24,17 +24,26 @@ keeps millimetres; BEV heights are world z. Layout::
 
 <hash> covers what the optimisation depends on (ReconConfig.optimisation_dict: not the
 bev_* fields) and the segmentation cache it read, so a new BEV resolution or threshold
-re-renders from field.pt and never re-optimises. GroupResult.index merges field.json
-with one render's index (files relative to the group folder).
+re-renders from field.pt and never re-optimises. field.json and index.json are the records
+FieldRecord and RenderRecord of mapping.labels.records; a GroupResult joins them.
+
+`reconstruct_groups` runs many groups: up to `concurrent` are optimised together (their steps
+interleaved, engine.recon.optimize.OptimiseRun; on CUDA each one's step graph replays on its
+own stream, so groups of small images keep the GPU busy), the next group's images and
+segmentations load in a thread meanwhile, and BEV files are written by `io_workers` threads.
+Each group computes what it computes alone.
 """
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures as cf
 import dataclasses
 import io
 import os
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,19 +54,20 @@ from engine.recon.bev import BevRender, render_bev
 from engine.recon.config import ReconConfig
 from engine.recon.field import build_surfel_grid, group_trips
 from engine.recon.model import SurfelModel
-from engine.recon.optimize import make_reconstruction, optimise
+from engine.recon.optimize import LOSS_NAMES, OptimiseRun, Reconstruction, make_reconstruction
 from engine.recon.views import ReconViews, make_views, resize_view
 from mapping.conventions import BEV, NUM_ROAD_CLASSES, PSEUDO_LABEL_PAD_PX, PSEUDO_LABEL_RESOLUTION, BevGrid
-from mapping.data.io import (
-    DataError, atomic_write_bytes, atomic_write_json, config_hash, read_image, read_json,
-)  # fmt: skip
+from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json, config_hash, read_image, read_json
 from mapping.data.records import Trip
 from mapping.data.store import WorldStore
 from mapping.data.synthetic.gt import planar_pose
+from mapping.labels.records import (
+    RECON_VERSION, FieldRecord, FieldStats, GroupResult, KeyframeRender, RenderGrid, RenderRecord, RenderSettings,
+    RenderStats,
+)  # fmt: skip
 from mapping.labels.segment_cache import read_segmentation, segment_trip, segmentation_root
 from mapping.semantics.segmenters import SegmenterConfig
 
-RECON_VERSION = 2  # 2: field kept, renders keyed by their own settings
 FIELD_FILE = "field.pt"
 
 
@@ -162,10 +172,12 @@ def bev_pose(ego_to_world: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 class PeakMemory:
-    """Peak resident memory (CPU, sampled every 20 ms from /proc) or peak CUDA allocation of a block, in MiB."""
+    """Peak resident memory (CPU, sampled every 20 ms from /proc) or peak CUDA allocation of a block, in MiB.
 
-    def __init__(self, device: torch.device):
-        self.device, self.peak_mib, self._stop = device, 0.0, threading.Event()
+    reset=False (CUDA): the process's peak since it was last reset (blocks that overlap other work)."""
+
+    def __init__(self, device: torch.device, reset: bool = True):
+        self.device, self.peak_mib, self._stop, self.reset = device, 0.0, threading.Event(), reset
 
     @staticmethod
     def _rss_mib() -> float:
@@ -178,7 +190,8 @@ class PeakMemory:
 
     def __enter__(self) -> "PeakMemory":
         if self.device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats(self.device)
+            if self.reset:
+                torch.cuda.reset_peak_memory_stats(self.device)
         else:
             self.peak_mib = self._rss_mib()
             self._thread = threading.Thread(target=self._sample, daemon=True)
@@ -200,46 +213,21 @@ def _write_bev(path: Path, r: BevRender) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def read_bev(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """classes, observed, rgb, height of one stored BEV render."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in ("classes", "observed", "rgb", "height")}
-    except (OSError, ValueError, KeyError, EOFError) as e:
-        raise DataError(f"{path}: not a readable BEV render ({e})") from e
-
-
 def bev_grid(recon_cfg: ReconConfig) -> tuple[BevGrid, int]:
     """The unpadded BEV grid at recon.bev_resolution and its render margin in pixels (4 m)."""
     pad_m = PSEUDO_LABEL_PAD_PX * PSEUDO_LABEL_RESOLUTION
     return BEV.with_resolution(recon_cfg.bev_resolution), int(round(pad_m / recon_cfg.bev_resolution))
 
 
-def render_settings(recon_cfg: ReconConfig, grid: BevGrid, pad_px: int) -> dict:
-    """Everything a group's BEV renders depend on besides the optimised field (keys bev-<hash>)."""
-    return {"grid": {"x_range": list(grid.x_range), "y_range": list(grid.y_range), "resolution": grid.resolution,
-                     "pad_px": pad_px},
-            "alpha_threshold": recon_cfg.bev_alpha_threshold, "camera_height": recon_cfg.bev_camera_height}
+def render_settings(recon_cfg: ReconConfig, grid: BevGrid, pad_px: int) -> RenderSettings:
+    """Everything a group's BEV renders depend on besides the optimised field (its JSON keys bev-<hash>)."""
+    return RenderSettings(RenderGrid(tuple(grid.x_range), tuple(grid.y_range), grid.resolution, pad_px),
+                          recon_cfg.bev_alpha_threshold, recon_cfg.bev_camera_height)
 
 
-@dataclass(frozen=True)
-class GroupResult:
-    """A finished group's folder and index (its field.json merged with one render's index)."""
-
-    root: Path
-    index: dict
-
-    def bev(self, token: str) -> dict[str, np.ndarray]:
-        entry = self.index["keyframes"].get(token)
-        if entry is None:
-            raise KeyError(f"{self.root}: no keyframe {token!r} in render {self.index.get('render')!r}")
-        return read_bev(self.root / entry["file"])
-
-
-def _merged(out: Path, field: dict, render: dict) -> GroupResult:
-    stats = {**field["stats"], **render["stats"]}
-    return GroupResult(out, {**field, "render": render["name"], "grid": render["settings"]["grid"],
-                             "keyframes": render["keyframes"], "stats": stats})
+def _read_result(out: Path, name: str) -> GroupResult:
+    return GroupResult(out, FieldRecord.from_json(read_json(out / "field.json"), str(out / "field.json")),
+                       RenderRecord.from_json(read_json(out / name / "index.json"), str(out / name / "index.json")))
 
 
 def _save_field(path: Path, model: SurfelModel) -> None:
@@ -266,9 +254,11 @@ def _load_field(path: Path, poses: np.ndarray, cfg: ReconConfig, device: torch.d
     return model
 
 
-def _render(out: Path, name: str, settings: dict, model: SurfelModel, trips: list[Trip], origin: np.ndarray,
-            grid: BevGrid, pad_px: int, recon_cfg: ReconConfig) -> dict:
-    padded, keyframes = grid.padded(pad_px), {}
+def _render(out: Path, name: str, settings: RenderSettings, model: SurfelModel, trips: list[Trip],
+            origin: np.ndarray, recon_cfg: ReconConfig, io_pool: cf.Executor | None = None) -> RenderRecord:
+    """Render and store every keyframe's BEV (files written by io_pool's threads when given), then index.json."""
+    grid, pad_px = settings.grid.grid(), settings.grid.pad_px
+    padded, keyframes, writes = grid.padded(pad_px), {}, []
     t0 = time.perf_counter()
     with torch.no_grad():
         for trip in trips:
@@ -276,13 +266,156 @@ def _render(out: Path, name: str, settings: dict, model: SurfelModel, trips: lis
                 r = render_bev(model, bev_pose(f.ego_to_world, origin), padded, pad_px,
                                alpha_threshold=recon_cfg.bev_alpha_threshold, camera_height=recon_cfg.bev_camera_height)
                 r = dataclasses.replace(r, height=r.height + np.float32(origin[2]))
-                _write_bev(out / name / f"{f.token}.npz", r)
-                keyframes[f.token] = {"trip": trip.token, "file": f"{name}/{f.token}.npz", "coverage": r.coverage}
+                path = out / name / f"{f.token}.npz"
+                if io_pool is None:
+                    _write_bev(path, r)
+                else:
+                    writes.append(io_pool.submit(_write_bev, path, r))
+                keyframes[f.token] = KeyframeRender(trip.token, f"{name}/{f.token}.npz", r.coverage)
+    for w in writes:
+        w.result()  # re-raises a failed write
     seconds = time.perf_counter() - t0
-    render = {"version": RECON_VERSION, "name": name, "settings": settings, "keyframes": keyframes,
-              "stats": {"bev_seconds": seconds, "bev_per_keyframe_s": seconds / max(len(keyframes), 1)}}
-    atomic_write_json(out / name / "index.json", render)
+    render = RenderRecord(name, settings, keyframes, RenderStats(seconds, seconds / max(len(keyframes), 1)))
+    atomic_write_json(out / name / "index.json", render.to_json())
     return render
+
+
+@dataclass
+class _Job:
+    """A group being optimised: its inputs, its reconstruction and the run that steps it."""
+
+    group: ReconGroup
+    out: Path
+    trips: list[Trip]
+    origin: np.ndarray
+    recon: Reconstruction
+    run: OptimiseRun
+    segment_seconds: float
+    load_seconds: float
+    memory: PeakMemory | None  # per-group peak memory (one group at a time only)
+
+
+def _group_folder(store, group: ReconGroup, recon_cfg, seg_cfg, data_root, true_poses: bool) -> Path:
+    return recon_root(store, recon_cfg, seg_cfg, data_root) / (group.name + ("-true-poses" if true_poses else ""))
+
+
+def _prepare(store: WorldStore, group: ReconGroup, recon_cfg: ReconConfig, seg_cfg: SegmenterConfig, data_root,
+             device: torch.device, true_poses: bool, measure_memory: bool) -> _Job:
+    """Segment (or reuse) the group's trips, load its views and LiDAR, make its reconstruction."""
+    out = _group_folder(store, group, recon_cfg, seg_cfg, data_root, true_poses)
+    trips = [with_poses(store.trip(group.location, t), true_poses) for t in group.trips]
+    t0 = time.perf_counter()
+    seg_dirs = [segment_trip(store, t, seg_cfg, recon_cfg, data_root) for t in trips]
+    t_seg = time.perf_counter() - t0
+    origin = np.concatenate([t.positions() for t in trips]).mean(0)
+    memory = PeakMemory(device).__enter__() if measure_memory else None
+    t0 = time.perf_counter()
+    views = load_views(store, trips, seg_dirs, origin, device, recon_cfg.image_width, recon_cfg.crop_top)
+    poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
+    recon = make_reconstruction(poses, views, recon_cfg, load_lidar(store, trips, origin), NUM_ROAD_CLASSES)
+    t_load = time.perf_counter() - t0
+    return _Job(group, out, trips, origin, recon, OptimiseRun(recon, out / "checkpoint.pt"), t_seg, t_load, memory)
+
+
+def _finish(job: _Job, name: str, settings: RenderSettings, recon_cfg: ReconConfig, concurrent: int,
+            process_memory: PeakMemory | None, io_pool, true_poses: bool, device: torch.device) -> GroupResult:
+    """After the group's last step: stats, BEV renders, the field and field.json, the checkpoint removed."""
+    optimised = job.run.finish(concurrent)
+    render = _render(job.out, name, settings, job.recon.model, job.trips, job.origin, recon_cfg, io_pool)
+    if job.memory is not None:
+        job.memory.__exit__(None, None, None)
+        peak = job.memory.peak_mib
+    else:  # groups overlapped: the process's peak so far
+        process_memory.__exit__(None, None, None)
+        peak = process_memory.peak_mib
+    r = job.recon
+    stats = FieldStats(optimised, job.segment_seconds, job.load_seconds, peak, r.model.num_surfels, r.views.num_views,
+                       str(device), r.use_lidar)
+    g = job.group
+    field = FieldRecord(g.name, g.location, tuple(g.trips), "true" if true_poses else "recorded",
+                        tuple(float(x) for x in job.origin), FIELD_FILE, stats)
+    _save_field(job.out / FIELD_FILE, r.model)
+    atomic_write_json(job.out / "field.json", field.to_json())
+    (job.out / "checkpoint.pt").unlink(missing_ok=True)
+    return GroupResult(job.out, field, render)
+
+
+def _resolve_grid(recon_cfg: ReconConfig, grid: BevGrid | None, pad_px: int | None) -> tuple[BevGrid, int]:
+    default_grid, default_pad = bev_grid(recon_cfg)
+    grid = default_grid if grid is None else grid
+    pad_px = int(round(default_pad * default_grid.resolution / grid.resolution)) if pad_px is None else pad_px
+    return grid, pad_px
+
+
+def reconstruct_groups(store: WorldStore, groups: list[ReconGroup], recon_cfg: ReconConfig,
+                       seg_cfg: SegmenterConfig, data_root, device: str | torch.device = "cpu", progress: bool = True,
+                       grid: BevGrid | None = None, pad_px: int | None = None, true_poses: bool = False, *,
+                       concurrent: int = 1, io_workers: int = 0) -> Iterator[GroupResult]:
+    """reconstruct_group for each group, yielding results as groups finish (stored ones first).
+
+    concurrent: groups optimised together (each one's steps exactly as alone); above 1 the next
+    group loads in a thread while the others step, and peak memory is the process's (not per group).
+    io_workers: threads writing BEV files (0: written in this thread).
+    """
+    if concurrent < 1 or io_workers < 0:
+        raise ValueError(f"concurrent must be >= 1 and io_workers >= 0, got {concurrent} / {io_workers}")
+    grid, pad_px = _resolve_grid(recon_cfg, grid, pad_px)
+    settings = render_settings(recon_cfg, grid, pad_px)
+    name = f"bev-{config_hash(settings.to_json(), 8)}"
+    device = torch.device(device)
+    todo = collections.deque()
+    for group in groups:
+        out = _group_folder(store, group, recon_cfg, seg_cfg, data_root, true_poses)
+        if (out / "field.json").is_file() and (out / name / "index.json").is_file():
+            yield _read_result(out, name)
+        elif (out / "field.json").is_file():  # optimised before: render the new settings from the stored field
+            field = FieldRecord.from_json(read_json(out / "field.json"), str(out / "field.json"))
+            origin = np.asarray(field.origin, dtype=np.float64)
+            trips = [with_poses(store.trip(group.location, t), true_poses) for t in group.trips]
+            poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
+            model = _load_field(out / FIELD_FILE, poses, recon_cfg, device)
+            yield GroupResult(out, field, _render(out, name, settings, model, trips, origin, recon_cfg))
+        else:
+            todo.append(group)
+    if not todo:
+        return
+    from tqdm import tqdm  # noqa: PLC0415 (only the optimisation loop shows progress)
+
+    overlap = concurrent > 1
+    prep = lambda g: _prepare(store, g, recon_cfg, seg_cfg, data_root, device, true_poses, not overlap)  # noqa: E731
+    loader = cf.ThreadPoolExecutor(1, thread_name_prefix="recon-load") if overlap else None
+    io_pool = cf.ThreadPoolExecutor(io_workers, thread_name_prefix="bev-write") if io_workers else None
+    process_memory = PeakMemory(device, reset=False).__enter__() if overlap else None
+    next_job: cf.Future | None = None
+    active: list[_Job] = []
+    bar = tqdm(total=0, desc=todo[0].name if len(todo) == 1 else "recon", unit="it", disable=not progress,
+               leave=False)
+    try:
+        while todo or next_job is not None or active:
+            while len(active) < concurrent and (todo or next_job is not None):
+                job = next_job.result() if next_job is not None else prep(todo.popleft())
+                next_job = loader.submit(prep, todo.popleft()) if loader is not None and todo else None
+                bar.total += job.recon.total_steps
+                bar.update(job.recon.step_index)
+                active.append(job)
+            started = [job for job in active if job.run.running]
+            for job in started:
+                job.run.start()
+            for job in started:
+                job.run.end()
+                bar.update(1)
+            r = active[0].recon
+            if len(active) == 1 and r.step_index % r.cfg.log_every == 0:  # (a host sync: only every log_every)
+                bar.set_postfix({n: f"{x:.4g}" for n, x in zip(LOSS_NAMES, r.ema.tolist())}, refresh=False)
+            for job in [j for j in active if not j.run.running]:
+                active.remove(job)
+                yield _finish(job, name, settings, recon_cfg, concurrent, process_memory, io_pool, true_poses, device)
+    finally:
+        bar.close()
+        if loader is not None:
+            loader.shutdown(wait=True, cancel_futures=True)
+        if io_pool is not None:
+            io_pool.shutdown(wait=True)
 
 
 def reconstruct_group(store: WorldStore, group: ReconGroup, recon_cfg: ReconConfig, seg_cfg: SegmenterConfig,
@@ -293,51 +426,14 @@ def reconstruct_group(store: WorldStore, group: ReconGroup, recon_cfg: ReconConf
 
     grid / pad_px: the unpadded BEV grid and margin; None = bev_grid(recon_cfg).
     """
-    if grid is None or pad_px is None:
-        default_grid, default_pad = bev_grid(recon_cfg)
-        grid = default_grid if grid is None else grid
-        pad_px = int(round(default_pad * default_grid.resolution / grid.resolution)) if pad_px is None else pad_px
-    settings = render_settings(recon_cfg, grid, pad_px)
-    name = f"bev-{config_hash(settings, 8)}"
-    out = recon_root(store, recon_cfg, seg_cfg, data_root) / (group.name + ("-true-poses" if true_poses else ""))
-    if (out / "field.json").is_file() and (out / name / "index.json").is_file():
-        return _merged(out, read_json(out / "field.json"), read_json(out / name / "index.json"))
-    device = torch.device(device)
-    trips = [with_poses(store.trip(group.location, t), true_poses) for t in group.trips]
-    if (out / "field.json").is_file():  # optimised before: render the new settings from the stored field
-        field = read_json(out / "field.json")
-        origin = np.asarray(field["origin"], dtype=np.float64)
-        poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
-        model = _load_field(out / FIELD_FILE, poses, recon_cfg, device)
-        return _merged(out, field, _render(out, name, settings, model, trips, origin, grid, pad_px, recon_cfg))
-    t0 = time.perf_counter()
-    seg_dirs = [segment_trip(store, t, seg_cfg, recon_cfg, data_root) for t in trips]
-    t_seg = time.perf_counter() - t0
-    origin = np.concatenate([t.positions() for t in trips]).mean(0)
-    with PeakMemory(device) as mem:
-        t0 = time.perf_counter()
-        views = load_views(store, trips, seg_dirs, origin, device, recon_cfg.image_width, recon_cfg.crop_top)
-        poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
-        recon = make_reconstruction(poses, views, recon_cfg, load_lidar(store, trips, origin), NUM_ROAD_CLASSES)
-        t_load = time.perf_counter() - t0
-        stats = optimise(recon, out / "checkpoint.pt", progress=progress, desc=group.name)
-        render = _render(out, name, settings, recon.model, trips, origin, grid, pad_px, recon_cfg)
-    # segment_seconds: this call's segmentation, ~0 where an earlier run cached the trips' segmentations
-    stats.update(segment_seconds=t_seg, load_seconds=t_load, peak_memory_mib=mem.peak_mib,
-                 num_surfels=recon.model.num_surfels, num_views=views.num_views, device=str(device),
-                 lidar=recon.use_lidar)
-    field = {"version": RECON_VERSION, "group": group.name, "location": group.location, "trips": list(group.trips),
-             "poses": "true" if true_poses else "recorded", "origin": origin.tolist(), "field": FIELD_FILE,
-             "stats": stats}
-    _save_field(out / FIELD_FILE, recon.model)
-    atomic_write_json(out / "field.json", field)
-    (out / "checkpoint.pt").unlink(missing_ok=True)
-    return _merged(out, field, render)
+    (result,) = reconstruct_groups(store, [group], recon_cfg, seg_cfg, data_root, device, progress, grid, pad_px,
+                                   true_poses)
+    return result
 
 
 def reconstruct_world(store: WorldStore, recon_cfg: ReconConfig, seg_cfg: SegmenterConfig, data_root,
                       device: str | torch.device = "cpu", progress: bool = True,
-                      true_poses: bool = False) -> list[GroupResult]:
+                      true_poses: bool = False, concurrent: int = 1) -> list[GroupResult]:
     """Every group of recon_cfg.splits (single- or multi-trip by recon_cfg.multi_trip), finished ones reused."""
-    return [reconstruct_group(store, g, recon_cfg, seg_cfg, data_root, device, progress, true_poses=true_poses)
-            for g in plan_groups(store, recon_cfg)]
+    return list(reconstruct_groups(store, plan_groups(store, recon_cfg), recon_cfg, seg_cfg, data_root, device,
+                                   progress, true_poses=true_poses, concurrent=concurrent))

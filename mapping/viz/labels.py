@@ -145,14 +145,15 @@ def table_s1(variants: Mapping[str, dict], split: str = "val", area: str = "obse
     return "\n".join(lines)
 
 
-def _render_of(ev: dict, token: str) -> dict[str, np.ndarray]:
+def _render_of(ev: dict, token: str):
+    """The stored BEV render (mapping.labels.records.StoredBev) a label of `ev` was made from."""
     from mapping.labels.pipeline import group_markers  # noqa: PLC0415 (heavy imports)
-    from mapping.labels.reconstruct import read_bev  # noqa: PLC0415
+    from mapping.labels.records import StoredBev  # noqa: PLC0415
     from mapping.labels.store import LabelStore  # noqa: PLC0415
 
     group = ev["keyframes"][token]["group"]
-    marker = next(m for m in group_markers(LabelStore.open(ev["store"])) if m["group"] == group)
-    return read_bev(Path(marker["recon"]["folder"]) / marker["recon"]["render"] / f"{token}.npz")
+    marker = next(m for m in group_markers(LabelStore.open(ev["store"])) if m.group == group)
+    return StoredBev.read(Path(marker.recon_folder) / marker.render / f"{token}.npz")
 
 
 def figure_6(single: dict, multi: dict, tokens: Sequence[str], path) -> None:
@@ -169,8 +170,8 @@ def figure_6(single: dict, multi: dict, tokens: Sequence[str], path) -> None:
             labels = LabelStore.open(ev["store"])
             grid = labels.grid
             bev, label = _render_of(ev, token), labels.read(token)
-            pad = (bev["rgb"].shape[0] - grid.height) // 2
-            rgb = bev["rgb"][pad: pad + grid.height, pad: pad + grid.width]
+            pad = (bev.rgb.shape[0] - grid.height) // 2
+            rgb = bev.rgb[pad: pad + grid.height, pad: pad + grid.width]
             if not panels:
                 panels.append(("GT (over the single-trip colour BEV)", gt[token], rgb))
             cov = f"coverage {100 * label.coverage:.0f} %"
