@@ -32,13 +32,12 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
-import time
 from dataclasses import replace
 
 import numpy as np
 import torch
 
+from benchmarks.harness import median_time, sync  # noqa: F401  (sync: scripts/profile_surfel.py imports it here)
 from engine.kernels.surfel_api import check_surfels, make_views
 from engine.kernels.surfel_binning import bin_splats
 from engine.kernels.surfel_raster import (
@@ -57,24 +56,6 @@ FULL = dict(width=800, height=225, f=633.0, spacing=0.05, total=1_800_000, patch
             bev_grid=pseudo_label_grid().padded(PSEUDO_LABEL_PAD_PX), band=(160.0, 7.0))
 SMALL = dict(width=200, height=56, f=158.0, spacing=0.2, total=60_000, patch=(3.5, 11.5, 3.5),
              bev_grid=BevGrid((-34.0, 34.0), (-19.0, 19.0), 0.2), band=(80.0, 7.0))
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize(device)
-
-
-def median_time(fn, device: str, warmup: int, reps: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def copy_bandwidth(device: str, mbytes: int) -> float:

@@ -282,4 +282,4 @@ def test_synthetic_benchmark_scene_and_script(monkeypatch, capsys):
     monkeypatch.setattr("sys.argv", ["bench_recon.py", "--device", "cpu", "--small", "--steps", "5", "--warmup", "1"])
     bench.main()
     out = capsys.readouterr().out
-    assert "it/s" in out and "breakdown" in out
+    assert "it/s" in out and "forward" in out and "fused kernels vs twins: PASS; engines agree within 0.01: PASS" in out

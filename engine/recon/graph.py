@@ -28,6 +28,7 @@ import warp as wp
 from engine.kernels.surfel_api import make_views
 from engine.kernels.surfel_binning import deferred_key_checks, key_capacity, reserve_capacity, round_capacity
 
+_STREAMS: dict[str, list] = {}  # device -> streams of released graphs (reused: warp caches buffers per stream)
 HEADROOM = 1.15  # key capacity at the first capture: this much above the largest of the warm-up steps
 MAX_RECAPTURES = 8  # per step: more means a capacity that keeps overflowing (a bug, not a scene)
 EMA = 0.9  # as engine.recon.optimize.EMA
@@ -40,7 +41,8 @@ class StepGraph:
         self.recon = recon
         dev = recon.model.z.device
         self.device = dev
-        self.stream = torch.cuda.Stream(dev)
+        free = _STREAMS.setdefault(str(dev), [])
+        self.stream = free.pop() if free else torch.cuda.Stream(dev)
         self.vi = torch.zeros(1, dtype=torch.long, device=dev)
         self.lr = torch.zeros((), dtype=torch.float32, device=dev)
         self.flag = torch.zeros(1, dtype=torch.int32, pin_memory=True)
@@ -146,6 +148,16 @@ class StepGraph:
                           RuntimeWarning, stacklevel=3)
             self._restore()
             return False
+
+    def release(self) -> None:
+        """After the reconstruction's last step: drop the graph and hand the stream on (to the next group's)."""
+        self.graph = self.parts = None
+        self._checks = []
+        if self.stream is not None:
+            self.stream.synchronize()
+            _STREAMS.setdefault(str(self.device), []).append(self.stream)
+            self.stream = None
+        self.recon.graph = None  # further steps (none are expected) run eagerly
 
     def _restore(self) -> None:
         """After a failed capture: the optimiser as the eager steps expect it."""

@@ -368,10 +368,13 @@ class OptimiseRun:
         r = self.recon
         _synchronize(r)
         self.seconds = time.perf_counter() - self._t0 if self.done and self._t0 is not None else 0.0
+        state = _graph_state(r)
+        if r.graph is not None:
+            r.graph.release()
         if self.checkpoint is not None and self.done:
             save_checkpoint(self.checkpoint, r)
         return OptimiseStats(self.done, self.seconds, self.done / self.seconds if self.seconds > 0 else 0.0,
-                             dict(zip(LOSS_NAMES, r.ema.tolist())), concurrent, _graph_state(r))
+                             dict(zip(LOSS_NAMES, r.ema.tolist())), concurrent, state)
 
 
 def optimise_many(recons: list[Reconstruction], checkpoints: list | None = None, *, stop_after: int | None = None,
