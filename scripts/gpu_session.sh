@@ -5,7 +5,7 @@
 #   bash scripts/gpu_session.sh extras    (with .gpu_extras/ = extras bundle + setup.sh)
 # Logs and JSON go to $OUT (default ./gpu_out); a short table is printed last.
 set -uo pipefail
-phase=${1:?usage: gpu_session.sh kernels|extras|recon|train|experiments}
+phase=${1:?usage: gpu_session.sh kernels|extras|recon|recon21|labels21|train|experiments}
 OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
@@ -26,6 +26,26 @@ case $phase in
     source .gpu/setup.sh
     run bench_surfel python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
     run bench_recon python scripts/bench_recon.py --device cuda --out "$OUT/bench_recon.json"
+    ;;
+  recon21)  # issue 21, warp bundle (+ .gsplat/ from scripts/pack_gsplat.py): CUDA checks, then the timings (~6 min)
+    # bench_surfel: kernels vs twin (float32 / float64, both cameras), persp 800x225 and BEV timings;
+    # bench_recon: fused kernels vs twins, the step engines' agreement, it/s at reference scale of the
+    # graph / fused / former (baseline) engines, 8 small groups one at a time vs together;
+    # bench_gsplat: gsplat's 2DGS subset built here (build seconds), images compared, fwd+bwd ratio.
+    source .gpu/setup.sh
+    run bench_surfel timeout ${SURFEL_S:-150} python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
+    run bench_recon timeout ${RECON_S:-240} python scripts/bench_recon.py --device cuda --out "$OUT/bench_recon.json"
+    run bench_gsplat timeout ${GSPLAT_S:-240} python scripts/bench_gsplat.py --src .gsplat --jobs 16 \
+        --out "$OUT/bench_gsplat.json"
+    python -m benchmarks.summary "$OUT"
+    ;;
+  labels21)  # issue 21, both bundles (run right after a warp phase on the same machine): whole-world label
+    # time, single- then multi-trip, the former path on a few groups as the baseline. WORLD: the world
+    # overrides (default world=bench); the data root outside the tree (PMT_DATA_ROOT, default /tmp/d).
+    source .gpu_extras/setup.sh
+    export PMT_DATA_ROOT=${PMT_DATA_ROOT:-/tmp/d}
+    run bench_labels timeout ${LABELS_S:-560} python scripts/bench_labels.py --baseline-groups ${BASELINE_GROUPS:-4} \
+        --out "$OUT/bench_labels.json" -- ${WORLD:-world=bench} device=cuda labels=gpu
     ;;
   train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
     source .gpu_extras/setup.sh

@@ -17,15 +17,13 @@ import json
 import os
 import pstats
 import statistics
-import sys
 import time
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_surfel import FULL, SMALL, _cotangents, bev_scene, fwd_bwd, perspective_scene, sync  # noqa: E402
-
-from engine.kernels.surfel_raster import render_surfels  # noqa: E402
+from benchmarks.harness import sync
+from benchmarks.surfel_scenes import FULL, SMALL, _cotangents, bev_scene, fwd_bwd, perspective_scene
+from engine.kernels.surfel_raster import render_surfels
 
 
 def host_and_total(fn, dev: str, reps: int = 30, warmup: int = 5) -> tuple[float, float]:

@@ -1,0 +1,127 @@
+"""Whole-world pseudo-label time: single-trip and multi-trip labels of one world, and the former path.
+
+Composes the project's config with the Hydra overrides given after the options (the world,
+device, recon and labels groups: e.g. `world=bench device=cuda labels=gpu`), simulates the
+world if it is missing (timed apart), then in one process:
+- the labels of every group, single-trip then multi-trip, as scripts/make_pseudolabels.py makes
+  them (mapping.labels.pipeline.make_pseudolabels with the composed recon and labels configs;
+  fresh caches under <data_root>/bench_labels/<run>/), each wall-clocked, then scored (Tab. 1 AP,
+  timed apart);
+- the former path as the baseline: recon.engine.fused=false and labels stages in turn
+  (labels.concurrent_groups=1, post_workers=0, io_workers=0), on the first --baseline-groups
+  single-trip groups only (shard 0 of ceil(groups / n): the same code path), and its whole-world
+  single-trip time extrapolated from their mean (marked as an estimate).
+The labels are the same function either way (the engines agree up to float rounding), so the
+baseline's AP is not recomputed. A short table is printed last; --out writes the JSON.
+
+Usage: PYTHONPATH=. python scripts/bench_labels.py --out bench_labels.json -- world=bench device=cuda labels=gpu
+       PYTHONPATH=. python scripts/bench_labels.py --baseline-groups 1 -- world=tiny recon=tiny device=cpu
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import shutil
+import time
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+
+from benchmarks.harness import device_name, write_json
+from engine.recon.config import ReconConfig, StepEngine
+from mapping.configs import register_configs, to_dataclass
+from mapping.data.simulate import resolve_device, simulate_world
+from mapping.data.synthetic.config import WorldConfig
+from mapping.labels.pipeline import LabelsConfig, label_eval, make_pseudolabels
+from mapping.labels.post import PostConfig
+from mapping.labels.reconstruct import plan_groups
+from mapping.semantics.segmenters import SegmenterConfig
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+TARGET_S = 240.0  # issue 21: a bench world's single- and multi-trip labels on one H100
+
+
+def _labels(store, recon, seg, post, root: Path, labels: LabelsConfig, device: str) -> tuple[float, object]:
+    t0 = time.perf_counter()
+    out = make_pseudolabels(store, recon, seg, post, root, labels, device=device, progress=False)
+    return time.perf_counter() - t0, out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides (world=..., device=..., labels=..., recon...)")
+    ap.add_argument("--baseline-groups", type=int, default=4, help="single-trip groups of the former path (0: skip)")
+    ap.add_argument("--keep", action="store_true", help="keep the label runs' caches (default: removed at the end)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=list(args.overrides))
+    device = resolve_device(str(cfg.device))
+    if device == "cpu":
+        import torch
+
+        torch.set_num_threads(1)  # warp's CPU kernels are serial (as make_pseudolabels.py)
+    data_root = Path(cfg.data_root)
+    recon = to_dataclass(cfg.recon, ReconConfig)
+    seg = to_dataclass(cfg.segmenter, SegmenterConfig)
+    post = to_dataclass(cfg.post, PostConfig)
+    labels = to_dataclass(cfg.labels, LabelsConfig)
+    t0 = time.perf_counter()
+    store = simulate_world(to_dataclass(cfg.world, WorldConfig), data_root, device=device, progress=False)
+    res = {"device": device_name(device), "overrides": list(args.overrides), "world": str(store.root),
+           "simulate_s": time.perf_counter() - t0, "labels_config": dataclasses.asdict(labels),
+           "engine": dataclasses.asdict(recon.engine), "runs": {}}
+    runs = data_root / "bench_labels"
+    shutil.rmtree(runs, ignore_errors=True)  # fresh caches: every stage runs
+    for mode in ("single", "multi"):
+        rc = dataclasses.replace(recon, multi_trip=mode == "multi")
+        wall, store_labels = _labels(store, rc, seg, post, runs / "new", labels, device)
+        t1 = time.perf_counter()
+        ev = label_eval(store_labels, store, args.overrides, wall_s=wall)
+        groups = list(ev.timings.groups.values())
+        res["runs"][mode] = {
+            "wall_s": wall, "eval_s": time.perf_counter() - t1, "groups": len(groups),
+            "keyframes": len(ev.keyframes), "views": sum(g.num_views or 0 for g in groups),
+            "steps": sum(g.optimise_steps or 0 for g in groups),
+            "ap": {s: {"full": a.full["mAP"], "observed": a.observed["mAP"]} for s, a in ev.ap.items()},
+            "coverage_mean": ev.ap["all"].coverage.mean,
+            "stage_sums_s": {k: sum(getattr(g, k) or 0.0 for g in groups)
+                             for k in ("segment_s", "load_s", "optimise_s", "bev_s", "post_s")}}
+        res["runs"][mode]["views_per_s"] = res["runs"][mode]["steps"] / wall
+    res["labels_wall_s"] = sum(r["wall_s"] for r in res["runs"].values())
+    n = args.baseline_groups
+    if n:
+        former = dataclasses.replace(recon, multi_trip=False, engine=StepEngine(fused=False))
+        total = len(plan_groups(store, former))
+        shards = math.ceil(total / min(n, total))
+        one_by_one = LabelsConfig(shard=0, num_shards=shards)
+        wall, _ = _labels(store, former, seg, post, runs / "former", one_by_one, device)
+        done = len(range(0, total, shards))
+        res["baseline"] = {"groups": done, "of": total, "wall_s": wall, "per_group_s": wall / done,
+                           "single_trip_estimate_s": wall / done * total}
+        new = res["runs"]["single"]
+        res["baseline"]["speedup_single_trip_estimate"] = res["baseline"]["single_trip_estimate_s"] / new["wall_s"]
+    if not args.keep:
+        shutil.rmtree(runs, ignore_errors=True)
+    write_json(args.out, res)
+    print(f"\n{Path(res['world']).name} on {res['device']} (simulated in {res['simulate_s']:.1f} s; "
+          f"labels {labels}; engine {recon.engine})")
+    print("run | groups | keyframes | views (steps) | wall s | views/s | eval s | AP all full / observed")
+    for mode, r in res["runs"].items():
+        ap_all = r["ap"]["all"]
+        print(f"{mode}-trip | {r['groups']} | {r['keyframes']} | {r['steps']} | {r['wall_s']:.1f} | "
+              f"{r['views_per_s']:.0f} | {r['eval_s']:.1f} | {100 * ap_all['full']:.1f} / {100 * ap_all['observed']:.1f}")
+    if "baseline" in res:
+        b = res["baseline"]
+        print(f"former path, {b['groups']} of {b['of']} single-trip groups: {b['wall_s']:.1f} s "
+              f"({b['per_group_s']:.1f} s a group; whole single-trip world ~{b['single_trip_estimate_s']:.0f} s, "
+              f"estimate) -> {b['speedup_single_trip_estimate']:.1f}x")
+    print(f"single + multi-trip labels: {res['labels_wall_s']:.1f} s (target <= {TARGET_S:.0f} s on one H100)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,133 @@
+"""The benchmark scripts of the surfel engine and the label pipeline, end to end at toy sizes (CPU)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_surfel_small(monkeypatch, capsys, tmp_path):
+    import benchmarks.surfel_scenes as scenes
+    from mapping.conventions import BevGrid
+
+    bench = _script("bench_surfel")
+    tiny = dict(width=64, height=32, f=50.0, spacing=0.4, total=3000, patch=(3.5, 11.5, 3.5),
+                bev_grid=BevGrid((-10.0, 10.0), (-5.0, 5.0), 0.4), band=(20.0, 4.0))
+    monkeypatch.setattr(bench, "SMALL", tiny)
+    monkeypatch.setattr(scenes, "SMALL", tiny)
+    out = tmp_path / "surfel.json"
+    monkeypatch.setattr("sys.argv", ["bench_surfel.py", "--device", "cpu", "--small", "--reps", "1", "--warmup", "0",
+                                     "--ref-reps", "1", "--out", str(out)])
+    assert bench.main() == 0
+    res = json.loads(out.read_text())
+    assert [c["case"] for c in res["cases"]] == ["persp_c3", "persp_c6", "bev_c6"]
+    assert all(max(c["max_abs_err_vs_twin"].values()) < 1e-4 for c in res["cases"])  # the scene itself agrees
+    assert "persp_c3 | 64x32" in capsys.readouterr().out
+
+
+def _fake_wheel(path: Path) -> Path:
+    """A zip with gsplat's layout: what pack_gsplat keeps and drops, glm headers reached and not."""
+    cuda, glm = "gsplat/cuda", "gsplat/cuda/csrc/third_party/glm"
+    files = {f"{cuda}/ext.cpp": '#include "Ops.h"\n', f"{cuda}/include/Ops.h": "#include <glm/glm.hpp>\n",
+             f"{cuda}/csrc/Projection.cpp": "", f"{cuda}/csrc/Common.h": "#include <glm/gtc/type_ptr.hpp>\n",
+             f"{glm}/glm/glm.hpp": '#include "detail/setup.hpp"\n', f"{glm}/glm/detail/setup.hpp": "",
+             f"{glm}/glm/gtc/type_ptr.hpp": '#include "../detail/setup.hpp"\n#include "type_ptr.inl"\n',
+             f"{glm}/glm/gtc/type_ptr.inl": "", f"{glm}/glm/gtx/unused.hpp": "", f"{glm}/copying.txt": "MIT",
+             f"{cuda}/csrc/ProjectionEWA3DGSFused.cu": "", "gsplat-1.5.3.dist-info/METADATA": "Version: 1.5.3\n"}
+    for k in ("Projection2DGSFused.cu", "IntersectTile.cu", "RasterizeToPixels2DGSFwd.cu",
+              "RasterizeToPixels2DGSBwd.cu"):
+        files[f"{cuda}/csrc/{k}"] = ""
+    with zipfile.ZipFile(path, "w") as z:
+        for k, v in files.items():
+            z.writestr(k, v)
+    return path
+
+
+def test_pack_gsplat_keeps_the_2dgs_path_and_its_headers(tmp_path, monkeypatch):
+    import tarfile
+
+    wheel = _fake_wheel(tmp_path / "gsplat-1.5.3-py3-none-any.whl")
+    monkeypatch.setattr("sys.argv", ["pack_gsplat.py", str(wheel), "--out", str(tmp_path / "pack")])
+    _script("pack_gsplat").main()
+    manifest = json.loads((tmp_path / "pack" / "manifest.json").read_text())
+    assert manifest["gsplat_version"] == "1.5.3"
+    with tarfile.open(tmp_path / "pack" / "gsplat_2dgs.tar.xz") as tar:
+        names = set(tar.getnames())
+    assert names == set(manifest["files"])
+    glm = "gsplat/cuda/csrc/third_party/glm/glm"
+    assert {f"{glm}/glm.hpp", f"{glm}/detail/setup.hpp", f"{glm}/gtc/type_ptr.hpp", f"{glm}/gtc/type_ptr.inl"} <= names
+    assert f"{glm}/gtx/unused.hpp" not in names  # not included by anything kept
+    assert "gsplat/cuda/csrc/ProjectionEWA3DGSFused.cu" not in names  # the 3DGS kernels stay behind
+    assert "gsplat/cuda/csrc/RasterizeToPixels2DGSBwd.cu" in names
+
+
+def test_bench_gsplat_without_cuda_says_so(tmp_path, monkeypatch, capsys):
+    bench = _script("bench_gsplat")
+    monkeypatch.setattr(bench.torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr("sys.argv", ["bench_gsplat.py", "--out", str(tmp_path / "g.json")])
+    assert bench.main() == 0
+    assert "SKIPPED" in capsys.readouterr().out and "error" in json.loads((tmp_path / "g.json").read_text())
+
+
+def test_bench_gsplat_builds_the_packed_subset(tmp_path, monkeypatch):
+    """The build step: the archive unpacked once, gsplat's host files and the four kernels, its include paths."""
+    import torch.utils.cpp_extension as ext
+
+    wheel = _fake_wheel(tmp_path / "gsplat-1.5.3-py3-none-any.whl")
+    monkeypatch.setattr("sys.argv", ["pack_gsplat.py", str(wheel), "--out", str(tmp_path / "pack")])
+    _script("pack_gsplat").main()
+    seen = {}
+    monkeypatch.setattr(ext, "load", lambda **kw: seen.update(kw) or "module")
+    bench = _script("bench_gsplat")
+    mod, seconds = bench.build(tmp_path / "pack", tmp_path / "build", 2, False)
+    assert mod == "module" and seconds >= 0
+    assert [Path(s).name for s in seen["sources"]] == [
+        "ext.cpp", "Projection.cpp", "IntersectTile.cu", "Projection2DGSFused.cu", "RasterizeToPixels2DGSBwd.cu",
+        "RasterizeToPixels2DGSFwd.cu"]
+    assert all(Path(p).is_dir() for p in seen["extra_include_paths"]) and "-use_fast_math" in seen["extra_cuda_cflags"]
+    with pytest.raises(FileNotFoundError, match="pack_gsplat"):
+        bench.build(tmp_path / "nothing", tmp_path / "build2", 2, False)
+
+
+def test_summary_table(tmp_path, capsys):
+    from benchmarks import summary
+
+    (tmp_path / "bench_recon.json").write_text(json.dumps({
+        "scene": "synthetic-reference", "kernels": {"passed": True},
+        "check": {"steps": 30, "passed": False, "max_rel_diff": {"graph": 0.3, "former": 0.0}},
+        "engines": {"graph": {"it_per_s": 160.0, "graph": {"error": None}},
+                    "former": {"it_per_s": 100.0, "graph": None}},
+        "speedup_vs_former": {"graph": 1.6, "former": 1.0}}))
+    (tmp_path / "bench_gsplat.json").write_text(json.dumps({"error": "build failed: x"}))
+    rows = dict(summary.rows(tmp_path))
+    assert rows["bench_surfel"].startswith("missing") and rows["gsplat 2DGS peer"] == "build failed: x"
+    assert rows["step engines agree (30 steps)"].startswith("FAIL")
+    assert rows["recon synthetic-reference [graph] it/s (target >= 150 on an H100)"] == "160.0 (1.60x former)"
+
+
+@pytest.mark.slow
+def test_bench_labels_tiny_world(tmp_path, monkeypatch, capsys):
+    bench = _script("bench_labels")
+    monkeypatch.setenv("PMT_DATA_ROOT", str(tmp_path))
+    out = tmp_path / "labels.json"
+    monkeypatch.setattr("sys.argv", ["bench_labels.py", "--baseline-groups", "1", "--out", str(out), "--",
+                                     "world=tiny", "recon=tiny", "device=cpu"])
+    assert bench.main() == 0
+    res = json.loads(out.read_text())
+    assert set(res["runs"]) == {"single", "multi"} and res["baseline"]["groups"] == 1
+    assert res["labels_wall_s"] == pytest.approx(sum(r["wall_s"] for r in res["runs"].values()))
+    assert "single + multi-trip labels" in capsys.readouterr().out
+    assert not (tmp_path / "bench_labels").exists()  # the label runs' caches are removed
