@@ -33,9 +33,9 @@ case $phase in
     # graph / fused / former (baseline) engines, 8 small groups one at a time vs together;
     # bench_gsplat: gsplat's 2DGS subset built here (build seconds), images compared, fwd+bwd ratio.
     source .gpu/setup.sh
-    run bench_surfel timeout ${SURFEL_S:-150} python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
-    run bench_recon timeout ${RECON_S:-240} python scripts/bench_recon.py --device cuda --out "$OUT/bench_recon.json"
-    run bench_gsplat timeout ${GSPLAT_S:-240} python scripts/bench_gsplat.py --src .gsplat --jobs 16 \
+    run bench_surfel timeout ${SURFEL_S:-120} python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
+    run bench_recon timeout ${RECON_S:-200} python scripts/bench_recon.py --device cuda --out "$OUT/bench_recon.json"
+    run bench_gsplat timeout ${GSPLAT_S:-200} python scripts/bench_gsplat.py --src .gsplat --jobs 16 \
         --out "$OUT/bench_gsplat.json"
     python -m benchmarks.summary "$OUT"
     ;;
