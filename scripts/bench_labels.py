@@ -2,7 +2,8 @@
 
 Composes the project's config with the Hydra overrides given after the options (the world,
 device, recon and labels groups: e.g. `world=bench device=cuda labels=gpu`), simulates the
-world if it is missing (timed apart), then in one process:
+world if it is missing (timed apart), loads every kernel module on a toy scene (warm_up), then
+in one process:
 - the labels of every group, single-trip then multi-trip, as scripts/make_pseudolabels.py makes
   them (mapping.labels.pipeline.make_pseudolabels with the composed recon and labels configs;
   fresh caches under <data_root>/bench_labels/<run>/), each wall-clocked, then scored (Tab. 1 AP,
@@ -43,6 +44,29 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 TARGET_S = 240.0  # issue 21: a bench world's single- and multi-trip labels on one H100
 
 
+def warm_up(recon: ReconConfig, device: str) -> float:
+    """Load every kernel module the runs use (warp compiles or loads a module at its first launch) on a toy
+    scene, so that neither timed run pays it: a few steps of both engines and a BEV render."""
+    import numpy as np
+
+    from benchmarks.road import synthetic_road
+    from engine.recon.bev import render_bev
+    from engine.recon.optimize import make_reconstruction
+    from mapping.labels.reconstruct import bev_grid
+
+    t0 = time.perf_counter()
+    road = synthetic_road(length=6.0, spacing=0.25, width=64, height=18, frame_step=3.0, device=device)
+    for engine in (recon.engine, StepEngine(fused=False)):
+        cfg = dataclasses.replace(recon, spacing=0.25, engine=engine, epochs=1)
+        r = make_reconstruction(road.poses, road.views, cfg, road.lidar_points, grid=road.grid)
+        for k in range(min(r.total_steps, recon.engine.graph_warmup + 2)):
+            r.step(r.order(0)[k])
+    grid, pad = bev_grid(recon)
+    pose = np.eye(4)
+    render_bev(r.model, pose, grid.padded(pad), pad)
+    return time.perf_counter() - t0
+
+
 def _labels(store, recon, seg, post, root: Path, labels: LabelsConfig, device: str) -> tuple[float, object]:
     t0 = time.perf_counter()
     out = make_pseudolabels(store, recon, seg, post, root, labels, device=device, progress=False)
@@ -74,6 +98,7 @@ def main() -> int:
     res = {"device": device_name(device), "overrides": list(args.overrides), "world": str(store.root),
            "simulate_s": time.perf_counter() - t0, "labels_config": dataclasses.asdict(labels),
            "engine": dataclasses.asdict(recon.engine), "runs": {}}
+    res["warm_up_s"] = warm_up(recon, device)
     runs = data_root / "bench_labels"
     shutil.rmtree(runs, ignore_errors=True)  # fresh caches: every stage runs
     for mode in ("single", "multi"):
@@ -107,7 +132,8 @@ def main() -> int:
     if not args.keep:
         shutil.rmtree(runs, ignore_errors=True)
     write_json(args.out, res)
-    print(f"\n{Path(res['world']).name} on {res['device']} (simulated in {res['simulate_s']:.1f} s; "
+    print(f"\n{Path(res['world']).name} on {res['device']} (simulated in {res['simulate_s']:.1f} s, kernels loaded in "
+          f"{res['warm_up_s']:.1f} s; "
           f"labels {labels}; engine {recon.engine})")
     print("run | groups | keyframes | views (steps) | wall s | views/s | eval s | AP all full / observed")
     for mode, r in res["runs"].items():

@@ -32,20 +32,24 @@ case $phase in
     # bench_recon: fused kernels vs twins, the step engines' agreement, it/s at reference scale of the
     # graph / fused / former (baseline) engines, 8 small groups one at a time vs together;
     # bench_gsplat: gsplat's 2DGS subset built here (build seconds), images compared, fwd+bwd ratio.
-    source .gpu/setup.sh
-    run bench_surfel timeout ${SURFEL_S:-120} python scripts/bench_surfel.py --device cuda --out "$OUT/bench_surfel.json"
-    run bench_recon timeout ${RECON_S:-200} python scripts/bench_recon.py --device cuda --out "$OUT/bench_recon.json"
-    run bench_gsplat timeout ${GSPLAT_S:-200} python scripts/bench_gsplat.py --src .gsplat --jobs 16 \
+    # DEVICE=cpu SMALL=1 runs the same phase on a CPU at small sizes (no bundle: the machine's own warp).
+    dev=${DEVICE:-cuda}
+    [ "$dev" = cuda ] && source .gpu/setup.sh
+    small=${SMALL:+--small}
+    run bench_surfel timeout ${SURFEL_S:-120} python scripts/bench_surfel.py --device $dev $small --out "$OUT/bench_surfel.json"
+    run bench_recon timeout ${RECON_S:-200} python scripts/bench_recon.py --device $dev $small --out "$OUT/bench_recon.json"
+    run bench_gsplat timeout ${GSPLAT_S:-200} python scripts/bench_gsplat.py --src .gsplat --jobs 16 $small \
         --out "$OUT/bench_gsplat.json"
     python -m benchmarks.summary "$OUT"
     ;;
   labels21)  # issue 21, both bundles (run right after a warp phase on the same machine): whole-world label
     # time, single- then multi-trip, the former path on a few groups as the baseline. WORLD: the world
     # overrides (default world=bench); the data root outside the tree (PMT_DATA_ROOT, default /tmp/d).
-    source .gpu_extras/setup.sh
+    dev=${DEVICE:-cuda}
+    [ "$dev" = cuda ] && source .gpu_extras/setup.sh
     export PMT_DATA_ROOT=${PMT_DATA_ROOT:-/tmp/d}
     run bench_labels timeout ${LABELS_S:-560} python scripts/bench_labels.py --baseline-groups ${BASELINE_GROUPS:-4} \
-        --out "$OUT/bench_labels.json" -- ${WORLD:-world=bench} device=cuda labels=gpu
+        --out "$OUT/bench_labels.json" -- ${WORLD:-world=bench} device=$dev ${LABELS:-labels=gpu}
     ;;
   train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
     source .gpu_extras/setup.sh

@@ -15,6 +15,7 @@ unpadded range (the grid without pad_px on every side).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,15 +67,23 @@ def render_bev(model: SurfelModel, ego_to_world: np.ndarray, grid, pad_px: int =
     feat, alpha, depth = out.features[0], out.alpha[0], out.depth[0]
     rendered = alpha > alpha_threshold
     classes = torch.argmax(feat[..., 3:], dim=-1)  # ties (a never-seen surfel's uniform probabilities) -> MASK
-    classes = torch.where(rendered, classes, torch.full_like(classes, MASK_CLASS))
+    classes = torch.where(rendered, classes, torch.full_like(classes, MASK_CLASS)).to(torch.uint8)
     rgb = (feat[..., :3] / alpha.clamp_min(1e-6)[..., None]).clamp(0, 1) * rendered[..., None]
-    classes, alpha, depth = classes.cpu().numpy().astype(np.uint8), alpha.cpu().numpy(), depth.cpu().numpy()
-    observed = rendered.cpu().numpy() & (classes != MASK_CLASS)
-    # world z of the ego point (x, y, camera_height - depth)
-    xy = grid.cell_centres_xy()
-    z_ego = camera_height - depth.astype(np.float64)
-    height = pose[2, 0] * xy[..., 0] + pose[2, 1] * xy[..., 1] + pose[2, 2] * z_ego + pose[2, 3]
-    height = np.where(alpha > 0, height, np.nan).astype(np.float32)
+    observed = rendered & (classes != MASK_CLASS)
+    # world z of the ego point (x, y, camera_height - depth), in float64 on the device (one copy of each raster
+    # to the host: on a GPU the host's share of a render is then the copies, not arithmetic over 1 M pixels)
+    xy = _cell_centres(grid, dev)
+    z_ego = camera_height - depth.double()
+    height = float(pose[2, 0]) * xy[..., 0] + float(pose[2, 1]) * xy[..., 1] + float(pose[2, 2]) * z_ego \
+        + float(pose[2, 3])
+    height = torch.where(alpha > 0, height, torch.full_like(height, float("nan"))).float()
+    observed = observed.cpu().numpy()
     inner = observed[pad_px : h - pad_px, pad_px : w - pad_px]
-    return BevRender(classes, observed, (rgb.cpu().numpy() * 255).round().astype(np.uint8), height,
-                     alpha.astype(np.float32), float(inner.mean()))
+    return BevRender(classes.cpu().numpy(), observed, (rgb * 255).round().to(torch.uint8).cpu().numpy(),
+                     height.cpu().numpy(), alpha.float().cpu().numpy(), float(inner.mean()))
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_centres(grid, device: torch.device) -> torch.Tensor:
+    """(H, W, 2) float64 ego xy of the grid's pixel centres on the device (BevGrid.cell_centres_xy)."""
+    return torch.as_tensor(grid.cell_centres_xy(), dtype=torch.float64, device=device)
