@@ -6,5 +6,5 @@ defaults:
   - labels_schema
   - _self_
 concurrent_groups: 8
-post_workers: 10
-io_workers: 4
+post_workers: 8
+io_workers: 6

@@ -43,6 +43,7 @@ import io
 import os
 import threading
 import time
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,7 +64,7 @@ from mapping.data.store import WorldStore
 from mapping.data.synthetic.gt import planar_pose
 from mapping.labels.records import (
     RECON_VERSION, FieldRecord, FieldStats, GroupResult, KeyframeRender, RenderGrid, RenderRecord, RenderSettings,
-    RenderStats,
+    RenderStats, StoredBev,
 )  # fmt: skip
 from mapping.labels.segment_cache import read_segmentation, segment_trip, segmentation_root
 from mapping.semantics.segmenters import SegmenterConfig
@@ -207,9 +208,16 @@ class PeakMemory:
             self.peak_mib = max(self.peak_mib, self._rss_mib())
 
 
+BEV_ZIP_LEVEL = 1  # deflate level of the stored renders: 3x faster to write than savez_compressed's 6, 9 % larger
+
+
 def _write_bev(path: Path, r: BevRender) -> None:
+    """classes, observed, rgb, height as an .npz (what np.load and StoredBev.read read), written atomically."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, classes=r.classes, observed=r.observed, rgb=r.rgb, height=r.height)
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=BEV_ZIP_LEVEL) as zf:
+        for name in StoredBev.FIELDS:
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(getattr(r, name)), allow_pickle=False)
     atomic_write_bytes(path, buf.getvalue())
 
 
