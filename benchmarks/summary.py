@@ -37,6 +37,10 @@ def rows(out: Path) -> list[tuple[str, str]]:
         by = {c["case"]: c for c in s["cases"]}
         persp = " / ".join(f"{by[c]['warp_fwd_bwd_ms']:.3f}" for c in ("persp_c3", "persp_c6") if c in by)
         r.append(("persp 800x225 fwd+bwd ms (c3 / c6; target < 1)", persp))
+        if "graph_ok" in by.get("persp_c3", {}):
+            g = " / ".join(f"{by[c]['warp_fwd_bwd_graph_ms']:.3f}" + ("" if by[c]["graph_ok"] else " FAIL")
+                           for c in ("persp_c3", "persp_c6") if c in by)
+            r.append(("persp 800x225 fwd+bwd as a CUDA graph ms (c3 / c6)", g))
         if "bev_c6" in by:
             r.append(("bev 1360x760 fwd / fwd+bwd ms", f"{by['bev_c6']['warp_fwd_ms']:.3f} / "
                                                        f"{by['bev_c6']['warp_fwd_bwd_ms']:.3f}"))

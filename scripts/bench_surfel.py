@@ -102,6 +102,50 @@ def traffic_bytes(params, cams, visible: int):
     return fwd, bwd
 
 
+def graph_fwd_bwd(params, cams, cot, dev, warmup: int, reps: int) -> dict:
+    """Forward + backward captured as one CUDA graph (as the reconstruction step replays it): the median ms of a
+    replay, and its outputs and gradients against an eager call's (max relative difference)."""
+    from engine.kernels.launch import cuda_graph_capture
+    from engine.kernels.surfel_binning import deferred_key_checks
+
+    stream = torch.cuda.Stream(dev)
+    ps = [p.detach().clone().requires_grad_(True) for p in params]  # the graph's static inputs
+    names = list(cot)
+
+    def step():
+        out = render_surfels(*ps, cams)
+        torch.autograd.backward([getattr(out, n) for n in names], [cot[n] for n in names])
+        return out
+
+    stream.wait_stream(torch.cuda.current_stream(dev))
+    with torch.cuda.stream(stream):  # eager first, on the capture stream: loads, buffers, the key capacity
+        for _ in range(3):
+            for p in ps:
+                p.grad = None
+            out = step()
+    torch.cuda.synchronize(dev)
+    ref = [getattr(out, n).detach().clone() for n in names] + [p.grad.clone() for p in ps]
+    for p in ps:
+        p.grad = None
+    graph = torch.cuda.CUDAGraph()
+    with cuda_graph_capture(graph, stream):
+        with deferred_key_checks() as checks:
+            out = render_surfels(*ps, cams)
+        torch.autograd.backward([getattr(out, n) for n in names], [cot[n] for n in names])
+
+    def replay():
+        with torch.cuda.stream(stream):
+            graph.replay()
+
+    replay()
+    torch.cuda.synchronize(dev)
+    got = [getattr(out, n) for n in names] + [p.grad for p in ps]
+    rel = max(float((a - b).double().norm() / b.double().norm().clamp_min(1e-30)) for a, b in zip(got, ref))
+    overflow = any(int(c.num_keys().item()) > c.capacity for c in checks)
+    return {"warp_fwd_bwd_graph_ms": 1e3 * median_time(replay, dev, warmup, reps), "graph_max_rel_diff": rel,
+            "graph_ok": rel < 1e-4 and not overflow}  # float32 sums added by atomics in another order
+
+
 def bench_case(name, params, cams, args, ref_cams=None):
     dev = args.device
     warm, reps, rreps = args.warmup, args.reps, args.ref_reps
@@ -111,6 +155,12 @@ def bench_case(name, params, cams, args, ref_cams=None):
         t_fwd = median_time(lambda: render_surfels(*params, cams), dev, warm, reps)
     t_fb = median_time(lambda: fwd_bwd(render_surfels, params, cams, cot), dev, warm, reps)
     t_fb_loss = median_time(lambda: fwd_loss_bwd(render_surfels, params, cams, cot), dev, warm, reps)
+    graph = {}
+    if dev.startswith("cuda"):
+        try:
+            graph = graph_fwd_bwd(params, cams, cot, dev, warm, reps)
+        except Exception as e:  # noqa: BLE001 (a failed capture is a FAIL in the table, not a crash)
+            graph = {"warp_fwd_bwd_graph_ms": float("nan"), "graph_ok": False, "graph_error": f"{type(e).__name__}: {e}"}
     blk = dict(pixel_block=args.ref_block)
     with torch.no_grad():
         out = render_surfels(*params, cams)
@@ -129,7 +179,7 @@ def bench_case(name, params, cams, args, ref_cams=None):
         ref_fwd_ms=t_ref_fwd * 1e3,
         ref_fwd_bwd_ms=t_ref_fb * 1e3, ref_fwd_bwd_scaled_from_rows=rc.height if ref_cams is not None else None,
         speedup_fwd=t_ref_fwd / t_fwd, speedup_fwd_bwd=t_ref_fb / t_fb, **stages,
-        fwd_gbps=fwd_b / t_fwd / 1e9, fwd_bwd_gbps=(fwd_b + bwd_b) / t_fb / 1e9, max_abs_err_vs_twin=err,
+        fwd_gbps=fwd_b / t_fwd / 1e9, fwd_bwd_gbps=(fwd_b + bwd_b) / t_fb / 1e9, max_abs_err_vs_twin=err, **graph,
     )
 
 
@@ -214,6 +264,8 @@ def main() -> int:
     by = {r["case"]: r for r in rows}
     result["targets"] = {  # the issue's GPU targets, evaluated on whatever device ran
         "persp_fwd_bwd_under_1ms": all(by[c]["warp_fwd_bwd_ms"] < 1.0 for c in ("persp_c3", "persp_c6")),
+        "persp_fwd_bwd_graph_under_1ms": all(by[c].get("warp_fwd_bwd_graph_ms", 1e9) < 1.0
+                                             for c in ("persp_c3", "persp_c6")),
         "bev_fwd_under_2ms": by["bev_c6"]["warp_fwd_ms"] < 2.0,
         "speedup_at_least_20x": all(min(r["speedup_fwd"], r["speedup_fwd_bwd"]) >= 20 for r in rows),
     }
@@ -223,19 +275,23 @@ def main() -> int:
     print("targets:", json.dumps(result["targets"]))
     print(f"\ndevice: {result['device']}   copy bandwidth: {result['copy_gbps']:.1f} GB/s   "
           f"(times: medians in ms; twin fwd+bwd of bev scaled from {ref_rows} rows)")
-    head = ["case", "WxH", "C", "surfels", "visible", "keys", "warp fwd", "warp f+b", "f+b+loss", "twin fwd", "twin f+b",
+    head = ["case", "WxH", "C", "surfels", "visible", "keys", "warp fwd", "warp f+b", "graph f+b", "f+b+loss",
+            "twin fwd", "twin f+b",
             "x fwd", "x f+b", "bin", "ras fwd", "ras bwd", "proj bwd", "GB/s f+b", "% copy"]
     print(" | ".join(head))
     for r in rows:
         vals = [r["case"], f"{r['width']}x{r['height']}", r["channels"], r["surfels"], r["visible"], r["tile_keys"],
-                f"{r['warp_fwd_ms']:.3f}", f"{r['warp_fwd_bwd_ms']:.3f}", f"{r['warp_fwd_loss_bwd_ms']:.3f}",
+                f"{r['warp_fwd_ms']:.3f}", f"{r['warp_fwd_bwd_ms']:.3f}",
+                f"{r['warp_fwd_bwd_graph_ms']:.3f}" + ("" if r["graph_ok"] else " FAIL") if "graph_ok" in r else "-",
+                f"{r['warp_fwd_loss_bwd_ms']:.3f}",
                 f"{r['ref_fwd_ms']:.1f}",
                 f"{r['ref_fwd_bwd_ms']:.1f}", f"{r['speedup_fwd']:.0f}", f"{r['speedup_fwd_bwd']:.0f}",
                 f"{r['bin_ms']:.3f}", f"{r['raster_fwd_ms']:.3f}", f"{r['raster_bwd_ms']:.3f}",
                 f"{r['project_bwd_ms']:.3f}", f"{r['fwd_bwd_gbps']:.1f}",
                 f"{100 * r['fwd_bwd_gbps'] / result['copy_gbps']:.1f}"]
         print(" | ".join(str(v) for v in vals))
-    return 0 if check.get("passed", True) else 1
+    graphs = all(r.get("graph_ok", True) for r in rows)
+    return 0 if check.get("passed", True) and graphs else 1
 
 
 if __name__ == "__main__":

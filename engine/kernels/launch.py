@@ -14,6 +14,7 @@ at launch, so callers pass tensors whose dtype and shape match the kernel argume
 
 from __future__ import annotations
 
+import contextlib
 import threading
 
 import torch
@@ -143,3 +144,21 @@ class Launcher:
                 cmd.set_dim(dim)
                 entry[1] = dim
         cmd.launch(stream)
+
+
+@contextlib.contextmanager
+def cuda_graph_capture(graph: "torch.cuda.CUDAGraph", stream: "torch.cuda.Stream"):
+    """Capture the torch and warp work issued on `stream` (made current) into `graph`.
+
+    Warp joins torch's capture as an external one (wp.capture_begin(external=True)), so its
+    sort takes graph allocations and the kernels' modules stay loaded while the graph lives.
+    Everything inside must be free of host syncs and allocations outside torch's graph pool:
+    run it once eagerly on the same stream first (kernel loads, per-stream buffers).
+    """
+    ws = wp.stream_from_torch(stream)
+    with wp.ScopedStream(ws, sync_enter=False), torch.cuda.graph(graph, stream=stream):
+        wp.capture_begin(stream=ws, force_module_load=False, external=True, capture_mode=wp.CaptureMode.GLOBAL)
+        try:
+            yield
+        finally:
+            wp.capture_end(stream=ws)

@@ -4,7 +4,7 @@ Every shape of a step is fixed by the camera setup and the padded cull list, so 
 step (cull lookup, fused inputs, binning, rasterisation, losses, backward, Adam, running
 losses) is captured once per reconstruction and replayed with the view index and the z rate
 written into device tensors. Warp launches join torch's capture on the same stream
-(wp.capture_begin(external=True) registers it, so warp's sort gets graph allocations). The
+(engine.kernels.launch.cuda_graph_capture). The
 warm-up steps before the capture run eagerly on the same stream (optimiser state, kernel
 loads, the key capacity, per-stream buffers), and so does every step if a capture fails.
 
@@ -23,8 +23,8 @@ import contextlib
 import warnings
 
 import torch
-import warp as wp
 
+from engine.kernels.launch import cuda_graph_capture
 from engine.kernels.surfel_api import make_views
 from engine.kernels.surfel_binning import deferred_key_checks, key_capacity, reserve_capacity, round_capacity
 
@@ -80,25 +80,20 @@ class StepGraph:
                 g["lr"] = self.lr
         opt.zero_grad(set_to_none=True)  # the captured backward allocates .grad in the graph's pool
         graph = torch.cuda.CUDAGraph()
-        ws = wp.stream_from_torch(self.stream)
-        with wp.ScopedStream(ws, sync_enter=False), torch.cuda.graph(graph, stream=self.stream):
-            wp.capture_begin(stream=ws, force_module_load=False, external=True, capture_mode=wp.CaptureMode.GLOBAL)
+        with cuda_graph_capture(graph, self.stream):
+            with deferred_key_checks() as checks:
+                total, parts = r.fused_losses(r.step_inputs(self.vi))
+            total.backward()
+            overflow = torch.zeros(1, dtype=torch.bool, device=dev)
+            for c in checks:
+                overflow |= c.num_keys() > c.capacity
+            opt.found_inf = overflow.float()
             try:
-                with deferred_key_checks() as checks:
-                    total, parts = r.fused_losses(r.step_inputs(self.vi))
-                total.backward()
-                overflow = torch.zeros(1, dtype=torch.bool, device=dev)
-                for c in checks:
-                    overflow |= c.num_keys() > c.capacity
-                opt.found_inf = overflow.float()
-                try:
-                    opt.step()
-                finally:
-                    del opt.found_inf
-                r.ema.copy_(torch.where(overflow, r.ema, EMA * r.ema + (1 - EMA) * parts))
-                self.flag.copy_(overflow.to(torch.int32), non_blocking=True)
+                opt.step()
             finally:
-                wp.capture_end(stream=ws)
+                del opt.found_inf
+            r.ema.copy_(torch.where(overflow, r.ema, EMA * r.ema + (1 - EMA) * parts))
+            self.flag.copy_(overflow.to(torch.int32), non_blocking=True)
         self.graph, self.parts, self._checks = graph, parts, checks
         self.captures += 1
 
