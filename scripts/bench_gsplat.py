@@ -130,8 +130,9 @@ def gsplat_render(C, means, quats, scales, opacities, features, cams):
     tw, th = -(-W // TILE), -(-H // TILE)
     _, isect_ids, flatten_ids = C.intersect_tile(means2d, radii, depths, None, None, V, TILE, tw, th, True, False)
     offsets = C.intersect_offset(isect_ids, V, tw, th).reshape(V, th, tw)
-    out, alphas, *_ = _Raster2DGS.apply(C, means2d, ray_t, colors.contiguous(), opacities[None].expand(V, -1).contiguous(),
-                                        normals, W, H, offsets, flatten_ids)
+    opac = opacities[None].expand(V, -1).contiguous()
+    out, alphas, *_ = _Raster2DGS.apply(C, means2d, ray_t, colors.contiguous(), opac, normals, W, H, offsets,
+                                        flatten_ids)
     return out[..., :F], alphas[..., 0]
 
 

@@ -160,7 +160,8 @@ def bench_case(name, params, cams, args, ref_cams=None):
         try:
             graph = graph_fwd_bwd(params, cams, cot, dev, warm, reps)
         except Exception as e:  # noqa: BLE001 (a failed capture is a FAIL in the table, not a crash)
-            graph = {"warp_fwd_bwd_graph_ms": float("nan"), "graph_ok": False, "graph_error": f"{type(e).__name__}: {e}"}
+            graph = {"warp_fwd_bwd_graph_ms": float("nan"), "graph_ok": False,
+                     "graph_error": f"{type(e).__name__}: {e}"}
     blk = dict(pixel_block=args.ref_block)
     with torch.no_grad():
         out = render_surfels(*params, cams)

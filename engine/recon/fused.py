@@ -346,8 +346,8 @@ class _PixelLosses(torch.autograd.Function):
         parts = feat.new_empty((P, 2))
         if P:
             _kernels(wp_float(feat.dtype)).pixels_fwd(P, [
-                desc2d(f2), desc(a1), desc(m1), desc2d(img), desc(s1), desc(exposure_a), desc(exposure_b), int(normalised),
-                desc(parts, 2)], *exec_of(feat))
+                desc2d(f2), desc(a1), desc(m1), desc2d(img), desc(s1), desc(exposure_a), desc(exposure_b),
+                int(normalised), desc(parts, 2)], *exec_of(feat))
         ctx.save_for_backward(f2, a1, m1, img, s1, exposure_a, exposure_b)
         ctx.normalised, ctx.shapes = normalised, (feat.shape, alpha.shape)
         return parts.sum(0)
@@ -361,8 +361,8 @@ class _PixelLosses(torch.autograd.Function):
         g_feat, g_alpha, g_exp = torch.empty_like(f2), torch.empty_like(a1), f2.new_empty((P, 6))
         if P:
             _kernels(wp_float(f2.dtype)).pixels_bwd(P, [
-                desc2d(f2), desc(a1), desc(m1), desc2d(img), desc(s1), desc(exposure_a), desc(exposure_b), int(ctx.normalised),
-                desc(g_sums), desc2d(g_feat), desc(g_alpha), desc2d(g_exp)], *exec_of(f2))
+                desc2d(f2), desc(a1), desc(m1), desc2d(img), desc(s1), desc(exposure_a), desc(exposure_b),
+                int(ctx.normalised), desc(g_sums), desc2d(g_feat), desc(g_alpha), desc2d(g_exp)], *exec_of(f2))
         g_ab = g_exp.sum(0)
         return (g_feat.view(ctx.shapes[0]), g_alpha.view(ctx.shapes[1]), g_ab[:3], g_ab[3:], None, None, None, None)
 
@@ -380,14 +380,16 @@ def _check_pixels(feat, alpha, exposure_a, exposure_b, mask, image, seg) -> None
         if t.dtype != feat.dtype:
             raise TypeError(f"{name} must have feat's dtype {feat.dtype}, got {t.dtype}")
     if exposure_a.shape != (3,) or exposure_b.shape != (3,):
-        raise ValueError(f"exposure_a, exposure_b must be (3,), got {tuple(exposure_a.shape)} / {tuple(exposure_b.shape)}")
+        raise ValueError(f"exposure_a, exposure_b must be (3,), got {tuple(exposure_a.shape)} / "
+                         f"{tuple(exposure_b.shape)}")
 
 
 def pixel_losses(feat, alpha, exposure_a, exposure_b, mask, image, seg, normalised: bool) -> torch.Tensor:
     """(2,) [sum over mask pixels and channels of |exp(a) c + b - image / 255|, sum of -log p[seg]].
 
     feat (H, W, 3 + K) composited colour then class probabilities, alpha (H, W), exposure_a / exposure_b (3,)
-    the view's exposure (engine.recon.model.Exposure), mask (H, W) {0, 1} (no gradient), image (H, W, 3) and seg (H, W) uint8.
+    the view's exposure (engine.recon.model.Exposure), mask (H, W) {0, 1} (no gradient), image (H, W, 3) and
+    seg (H, W) uint8.
     Differentiable in feat, alpha, exposure_a and exposure_b. Class ids index the K probabilities; a
     segmentation class >= K is out of range (the caller's views use the model's classes).
     """

@@ -8,13 +8,20 @@ ground box, render colour + class probabilities + depth in one pass, and minimis
 
 over the loss mask (rendered depth in (depth_min, depth_max), segmentation not MASK,
 opened; alpha above loss_min_alpha), with colour and probabilities divided by alpha when
-coverage_normalised (see ReconConfig). Adam (eps 1e-15) with a learning rate per parameter group; the z rate decays
+coverage_normalised (see ReconConfig). Adam (eps 1e-15) with a learning rate per parameter
+group; the z rate decays
 log-linearly from lr_z_init * extent to lr_z_final * extent over all steps (3DGS's
 schedule without delay), extent = 1.1 x the largest camera distance from their mean.
 Epochs visit every view once in an order drawn from (seed, epoch), so a run is a pure
 function of its inputs and config: on CPU it is bitwise deterministic, and a run resumed
 from a checkpoint (written atomically every checkpoint_every steps) equals one that was
 never interrupted.
+
+How a step runs is cfg.engine's (engine.recon.config.StepEngine; the same step up to float
+rounding): the glue around the renderer as fused warp kernels (engine.recon.fused, the
+default) or as the former torch ops; on CUDA the fused step replays as one CUDA graph per
+reconstruction (engine.recon.graph). `optimise_many` interleaves several reconstructions'
+steps (each as it runs alone).
 """
 
 from __future__ import annotations
@@ -37,7 +44,9 @@ from engine.recon.field import SurfelGrid, build_surfel_grid
 from engine.recon.graph import StepGraph
 from engine.recon.model import Exposure, SurfelModel, camera_extent
 from engine.recon.records import OptimiseStats
-from engine.recon.views import ReconViews, _row, box_capacity, cull_table, cull_view, cull_view_static, lidar_targets
+from engine.recon.views import (
+    ReconViews, box_capacity, cull_table, cull_view, cull_view_static, lidar_targets, view_row,
+)  # fmt: skip
 
 LOSS_NAMES = ("total", "rgb", "semantic", "smooth", "lidar")
 EMA = 0.9  # running-loss decay of the progress bar
@@ -140,7 +149,7 @@ class Reconstruction:
             if isinstance(i, int):  # the row's real entries only (their count is known on the host)
                 idx, count = self.cull.idx[i, : self.cull.host_counts[i]], self.cull.counts[i : i + 1]
             else:
-                idx, count = _row(self.cull.idx, i), self.cull.counts.index_select(0, i)
+                idx, count = view_row(self.cull.idx, i), self.cull.counts.index_select(0, i)
         elif self.cull_capacity is None:
             idx = cull_view(m.xy, v, i, c.cull_ahead, c.cull_behind, c.cull_width).to(torch.int32)
             count = torch.full((1,), idx.shape[0], dtype=torch.int32, device=dev)
@@ -157,7 +166,7 @@ class Reconstruction:
                                      v.height, c.near, c.far)
             e = self._exposure_ids.index_select(0, i)
             ea, eb = self.exposure.a.index_select(0, e)[0], self.exposure.b.index_select(0, e)[0]
-        return StepInputs(idx, count, cam, _row(v.images, i), _row(v.segs, i), ea, eb)
+        return StepInputs(idx, count, cam, view_row(v.images, i), view_row(v.segs, i), ea, eb)
 
     def fused_losses(self, inp: StepInputs) -> tuple[torch.Tensor, torch.Tensor]:
         """view_losses of the fused engine (engine.recon.fused), from step_inputs."""

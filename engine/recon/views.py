@@ -136,15 +136,15 @@ def make_views(images: np.ndarray, segs: np.ndarray, intrinsics: np.ndarray, cam
     )
 
 
-def _row(t: torch.Tensor, i: int | torch.Tensor) -> torch.Tensor:
+def view_row(t: torch.Tensor, i: int | torch.Tensor) -> torch.Tensor:
     """Row i of t; i a Python int or a (1,) int64 device tensor (no host sync: CUDA graph capture)."""
     return t[i] if isinstance(i, int) else t.index_select(0, i)[0]
 
 
 def _box(xy: torch.Tensor, views: ReconViews, i: int | torch.Tensor, ahead: float, behind: float,
          width: float) -> torch.Tensor:
-    rel = xy - _row(views.cam_xy, i)
-    f = _row(views.cam_forward, i)
+    rel = xy - view_row(views.cam_xy, i)
+    f = view_row(views.cam_forward, i)
     along = rel @ f
     across = rel[:, 1] * f[0] - rel[:, 0] * f[1]
     return (along > -behind) & (along < ahead) & (across.abs() < 0.5 * width)

@@ -41,7 +41,9 @@ from mapping.data.io import atomic_write_json, config_hash, read_json
 from mapping.data.store import WorldStore
 from mapping.labels.post import PostConfig
 from mapping.labels.post_jobs import PostJob, post_group
-from mapping.labels.reconstruct import ReconGroup, bev_grid, plan_groups, recon_root, reconstruct_groups, render_settings
+from mapping.labels.reconstruct import (
+    ReconGroup, bev_grid, plan_groups, recon_root, reconstruct_groups, render_settings,
+)  # fmt: skip
 from mapping.labels.records import (
     GroupMarker, GroupResult, GroupTiming, KeyframeEval, LabelEval, LabelTimings, SplitAp, Spread,
 )  # fmt: skip
@@ -188,7 +190,8 @@ def label_eval(labels: LabelStore, store: WorldStore, overrides=(), wall_s: floa
     for m in markers:
         cpu = m.post_cpu_seconds or {}
         for token, cov in m.coverage.items():
-            keyframes[token] = KeyframeEval(split_of.get(token), m.group, cov, m.post_seconds.get(token), cpu.get(token))
+            keyframes[token] = KeyframeEval(split_of.get(token), m.group, cov, m.post_seconds.get(token),
+                                            cpu.get(token))
     ap, tables = {}, []
     for split in sorted({k.split for k in keyframes.values()} - {None}) + ["all"]:
         ev = evaluate_label_store(labels, store, None if split == "all" else split)
