@@ -85,6 +85,7 @@ def test_overlapped_stages_write_the_same_store(setup, tmp_path):
 
     markers = pipeline.group_markers(lab)
     assert [m.field_stats.optimise.concurrent for m in markers] == [2, 2]
+    assert {t: c for m in markers for t, c in m.coverage.items()} == ref.coverage == lab.coverage
     assert all(m.post_cpu_seconds and set(m.post_cpu_seconds) == set(m.coverage) for m in markers)
 
 

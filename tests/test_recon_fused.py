@@ -188,13 +188,16 @@ def test_optimise_many_equals_one_at_a_time(road):
     cfg = ReconConfig(spacing=0.25, radius=4.0, epochs=1, cull_ahead=25.0)
     cfgs = [cfg, dataclasses.replace(cfg, seed=3, epochs=2)]  # another view order, twice the steps
     alone = [make_reconstruction(road.poses, road.views, c) for c in cfgs]
-    stats_alone = [optimise(r, progress=False) for r in alone]
+    for r in alone:  # the plain loop: every view of each epoch in the epoch's order
+        for s in range(r.total_steps):
+            r.step(r.order(s // r.views.num_views)[s % r.views.num_views])
     together = [make_reconstruction(road.poses, road.views, c) for c in cfgs]
     stats = optimise_many(together, progress=False)
-    assert [s.steps for s in stats] == [s.steps for s in stats_alone] == [24, 48]
-    assert [s.concurrent for s in stats] == [2, 2] and stats_alone[0].concurrent == 1
+    assert [s.steps for s in stats] == [24, 48] and [s.concurrent for s in stats] == [2, 2]
     for a, b in zip(alone, together):
         for k, v in a.model.state_dict().items():
             assert torch.equal(v, b.model.state_dict()[k]), k
-    assert stats[0].to_json()["losses"] == stats_alone[0].to_json()["losses"]
+        assert torch.equal(a.ema, b.ema)
+    one = optimise(make_reconstruction(road.poses, road.views, cfgs[0]), progress=False)
+    assert one.concurrent == 1 and one.losses == stats[0].losses
     assert type(stats[0]).from_json(stats[0].to_json()) == stats[0]
