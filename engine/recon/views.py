@@ -177,8 +177,8 @@ def cull_view_static(xy: torch.Tensor, views: ReconViews, i: int | torch.Tensor,
 
 
 def box_counts(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float, width: float) -> list[int]:
-    """The ground-box surfel count of every view (one host sync per view)."""
-    return [int(_box(xy, views, i, ahead, behind, width).sum()) for i in range(views.num_views)]
+    """The ground-box surfel count of every view (one host sync for all)."""
+    return torch.stack([_box(xy, views, i, ahead, behind, width).sum() for i in range(views.num_views)]).tolist()
 
 
 def box_capacity(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float, width: float,
@@ -208,9 +208,9 @@ def cull_table(xy: torch.Tensor, views: ReconViews, ahead: float, behind: float,
     capacity = box_capacity(xy, views, ahead, behind, width, multiple, counts)
     if views.num_views * capacity * 4 > max_bytes:
         return None
-    idx = torch.zeros((views.num_views, capacity), dtype=torch.int32, device=xy.device)
-    for i, n in enumerate(counts):
-        idx[i, :n] = cull_view(xy, views, i, ahead, behind, width)
+    idx = torch.empty((views.num_views, capacity), dtype=torch.int32, device=xy.device)
+    for i in range(views.num_views):  # cull_view's indices, padded with 0, without a host sync per view
+        idx[i] = torch.nonzero_static(_box(xy, views, i, ahead, behind, width), size=capacity, fill_value=0)[:, 0]
     dev_counts = torch.tensor(counts, dtype=torch.int32).to(xy.device)
     return CullTable(idx, dev_counts, tuple(counts))
 
