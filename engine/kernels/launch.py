@@ -156,8 +156,10 @@ def cuda_graph_capture(graph: "torch.cuda.CUDAGraph", stream: "torch.cuda.Stream
     run it once eagerly on the same stream first (kernel loads, per-stream buffers).
     """
     ws = wp.stream_from_torch(stream)
-    with wp.ScopedStream(ws, sync_enter=False), torch.cuda.graph(graph, stream=stream):
-        wp.capture_begin(stream=ws, force_module_load=False, external=True, capture_mode=wp.CaptureMode.GLOBAL)
+    # thread-local: other threads (the next group's loader, the autograd thread) may allocate meanwhile
+    capture = torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local")
+    with wp.ScopedStream(ws, sync_enter=False), capture:
+        wp.capture_begin(stream=ws, force_module_load=False, external=True, capture_mode=wp.CaptureMode.THREAD_LOCAL)
         try:
             yield
         finally:
