@@ -6,8 +6,8 @@ world if it is missing (timed apart), loads every kernel module on a toy scene (
 in one process:
 - the labels of every group, single-trip then multi-trip, as scripts/make_pseudolabels.py makes
   them (mapping.labels.pipeline.make_pseudolabels with the composed recon and labels configs;
-  fresh caches under <data_root>/bench_labels/<run>/), each wall-clocked, then scored (Tab. 1 AP,
-  timed apart);
+  fresh caches under <data_root>/bench_labels/<run>/), each wall-clocked, and with --eval scored
+  (Tab. 1 AP, timed apart: minutes on a big world's thousands of keyframes);
 - the former path as the baseline: recon.engine.fused=false and labels stages in turn
   (labels.concurrent_groups=1, post_workers=0, io_workers=0), on the first --baseline-groups
   single-trip groups only (shard 0 of ceil(groups / n): the same code path), and its whole-world
@@ -35,9 +35,10 @@ from engine.recon.config import ReconConfig, StepEngine
 from mapping.configs import register_configs, to_dataclass
 from mapping.data.simulate import resolve_device, simulate_world
 from mapping.data.synthetic.config import WorldConfig
-from mapping.labels.pipeline import LabelsConfig, label_eval, make_pseudolabels
+from mapping.labels.pipeline import LabelsConfig, group_markers, label_eval, make_pseudolabels
 from mapping.labels.post import PostConfig
 from mapping.labels.reconstruct import plan_groups
+from mapping.labels.records import GroupTiming
 from mapping.semantics.segmenters import SegmenterConfig
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -78,6 +79,7 @@ def main() -> int:
     ap.add_argument("overrides", nargs="*", help="Hydra overrides (world=..., device=..., labels=..., recon...)")
     ap.add_argument("--baseline-groups", type=int, default=4, help="single-trip groups of the former path (0: skip)")
     ap.add_argument("--keep", action="store_true", help="keep the label runs' caches (default: removed at the end)")
+    ap.add_argument("--eval", action="store_true", help="also score each store (Tab. 1 AP against the GT)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     register_configs()
@@ -104,17 +106,19 @@ def main() -> int:
     for mode in ("single", "multi"):
         rc = dataclasses.replace(recon, multi_trip=mode == "multi")
         wall, store_labels = _labels(store, rc, seg, post, runs / "new", labels, device)
-        t1 = time.perf_counter()
-        ev = label_eval(store_labels, store, args.overrides, wall_s=wall)
-        groups = list(ev.timings.groups.values())
+        groups = [GroupTiming.of(m) for m in group_markers(store_labels)]
         res["runs"][mode] = {
-            "wall_s": wall, "eval_s": time.perf_counter() - t1, "groups": len(groups),
-            "keyframes": len(ev.keyframes), "views": sum(g.num_views or 0 for g in groups),
-            "steps": sum(g.optimise_steps or 0 for g in groups),
-            "ap": {s: {"full": a.full["mAP"], "observed": a.observed["mAP"]} for s, a in ev.ap.items()},
-            "coverage_mean": ev.ap["all"].coverage.mean,
+            "wall_s": wall, "groups": len(groups), "keyframes": len(store_labels.tokens),
+            "views": sum(g.num_views or 0 for g in groups), "steps": sum(g.optimise_steps or 0 for g in groups),
+            "coverage_mean": sum(store_labels.coverage.values()) / max(len(store_labels.coverage), 1),
             "stage_sums_s": {k: sum(getattr(g, k) or 0.0 for g in groups)
                              for k in ("segment_s", "load_s", "optimise_s", "bev_s", "post_s")}}
+        if args.eval:
+            t1 = time.perf_counter()
+            ev = label_eval(store_labels, store, args.overrides, wall_s=wall)
+            res["runs"][mode]["eval_s"] = time.perf_counter() - t1
+            res["runs"][mode]["ap"] = {s: {"full": a.full["mAP"], "observed": a.observed["mAP"]}
+                                       for s, a in ev.ap.items()}
         res["runs"][mode]["views_per_s"] = res["runs"][mode]["steps"] / wall
     res["labels_wall_s"] = sum(r["wall_s"] for r in res["runs"].values())
     n = args.baseline_groups
@@ -135,11 +139,12 @@ def main() -> int:
     print(f"\n{Path(res['world']).name} on {res['device']} (simulated in {res['simulate_s']:.1f} s, kernels loaded in "
           f"{res['warm_up_s']:.1f} s; "
           f"labels {labels}; engine {recon.engine})")
-    print("run | groups | keyframes | views (steps) | wall s | views/s | eval s | AP all full / observed")
+    print("run | groups | keyframes | steps (views) | wall s | views/s | AP all full / observed (eval s)")
     for mode, r in res["runs"].items():
-        ap_all = r["ap"]["all"]
+        ap = (f"{100 * r['ap']['all']['full']:.1f} / {100 * r['ap']['all']['observed']:.1f} ({r['eval_s']:.0f} s)"
+              if "ap" in r else "- (--eval)")
         print(f"{mode}-trip | {r['groups']} | {r['keyframes']} | {r['steps']} | {r['wall_s']:.1f} | "
-              f"{r['views_per_s']:.0f} | {r['eval_s']:.1f} | {100 * ap_all['full']:.1f} / {100 * ap_all['observed']:.1f}")
+              f"{r['views_per_s']:.0f} | {ap}")
     if "baseline" in res:
         b = res["baseline"]
         print(f"former path, {b['groups']} of {b['of']} single-trip groups: {b['wall_s']:.1f} s "

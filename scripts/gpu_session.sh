@@ -48,8 +48,9 @@ case $phase in
     dev=${DEVICE:-cuda}
     [ "$dev" = cuda ] && source .gpu_extras/setup.sh
     export PMT_DATA_ROOT=${PMT_DATA_ROOT:-/tmp/d}
+    # EVAL=1 also scores both stores (Tab. 1 AP; minutes of CPU on a big world: left out of the time budget)
     run bench_labels timeout ${LABELS_S:-560} python scripts/bench_labels.py --baseline-groups ${BASELINE_GROUPS:-4} \
-        --out "$OUT/bench_labels.json" -- ${WORLD:-world=bench} device=$dev ${LABELS:-labels=gpu}
+        ${EVAL:+--eval} --out "$OUT/bench_labels.json" -- ${WORLD:-world=bench} device=$dev ${LABELS:-labels=gpu}
     ;;
   train)  # needs both bundles unpacked (run right after a warp phase on the same machine)
     source .gpu_extras/setup.sh

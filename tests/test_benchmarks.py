@@ -123,11 +123,11 @@ def test_bench_labels_tiny_world(tmp_path, monkeypatch, capsys):
     bench = _script("bench_labels")
     monkeypatch.setenv("PMT_DATA_ROOT", str(tmp_path))
     out = tmp_path / "labels.json"
-    monkeypatch.setattr("sys.argv", ["bench_labels.py", "--baseline-groups", "1", "--out", str(out), "--",
+    monkeypatch.setattr("sys.argv", ["bench_labels.py", "--baseline-groups", "1", "--eval", "--out", str(out), "--",
                                      "world=tiny", "recon=tiny", "device=cpu"])
     assert bench.main() == 0
     res = json.loads(out.read_text())
     assert set(res["runs"]) == {"single", "multi"} and res["baseline"]["groups"] == 1
     assert res["labels_wall_s"] == pytest.approx(sum(r["wall_s"] for r in res["runs"].values()))
-    assert "single + multi-trip labels" in capsys.readouterr().out
+    assert "single + multi-trip labels" in capsys.readouterr().out and "ap" in res["runs"]["single"]
     assert not (tmp_path / "bench_labels").exists()  # the label runs' caches are removed
