@@ -35,7 +35,7 @@ def test_read_checkpoint_names_the_file_and_what_is_wrong(tmp_path):
             return (print, ("unpickled",))
 
     (tmp_path / "crafted.pt").write_bytes(pickle.dumps({"model": Payload()}, protocol=2))
-    with pytest.raises(DataError, match="crafted.pt: not a readable training checkpoint"):
+    with pytest.raises(DataError, match="crafted.pt: refused, it names a type or function outside"):
         read_checkpoint(tmp_path / "crafted.pt")
     good = {"model": {"w": torch.ones(2)}, "config": {"model": {}, "data": {}, "data_root": "d"}}
     torch.save(good, tmp_path / "good.pt")

@@ -30,7 +30,8 @@ def test_train_script_gt_experiment(tmp_path):
     assert f"report       {tmp_path}/runs/gt/report.md" in run.stdout and "tensorboard --logdir" in run.stdout
     assert "Warp CUDA warning" not in run.stderr
     _predict_from_the_checkpoint(tmp_path, report)
-    again = _train(tmp_path, "train.epochs=2")  # same run name: resumes from last.pt
+    # same run name, more epochs: a changed config (the schedule), so resuming must be asked for
+    again = _train(tmp_path, "train.epochs=2", "train.resume=force")
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resumed from" in again.stderr + again.stdout
     assert json.loads((tmp_path / "runs" / "gt" / "report.json").read_text())["steps"] == 4
@@ -43,7 +44,9 @@ def _predict_from_the_checkpoint(data_root: Path, report: dict) -> None:
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     out = data_root / "runs" / "gt" / "predictions" / "val"
-    assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md", "figures", "gt.json",
-                                                     "nuscmap_results.json", "predictions.json"]  # no masks  # fmt: skip
+    assert sorted(p.name for p in out.iterdir()) == [  # no masks; the JSON inputs record their data
+        "eval.json", "eval.md", "figures", "gt.json", "gt.json.provenance.json", "nuscmap_results.json",
+        "predictions.json", "predictions.json.provenance.json",
+    ]  # fmt: skip
     assert json.loads((out / "eval.json").read_text())["full"]["mAP"] == report["evals"][-1]["results"][0]["mAP"]
     assert len(list((out / "figures").glob("*.png"))) == 1 and "| full |" in run.stdout

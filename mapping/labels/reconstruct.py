@@ -17,10 +17,15 @@ keeps millimetres; BEV heights are world z. Layout::
     <data_root>/recon/<world folder>/<hash>/<group>/
         checkpoint.pt          while optimising (resumable; removed when the field is stored)
         field.pt               the optimised surfel parameters, kept: renders at other settings reuse them
-        field.json             written after field.pt: group, location, trips, poses, origin, stats
+        field.json             written after field.pt: group, location, trips, poses, origin, stats, provenance
         bev-<render hash>/     one folder per render setting (recon.bev_*, grid, margin):
             <keyframe>.npz     classes (H, W) uint8, observed (H, W) bool, rgb (H, W, 3) uint8, height (H, W) float32
-            index.json         written last: render settings, keyframes {token: {trip, file, coverage}}, stats
+            index.json         written last: render settings, keyframes {token: {trip, file, coverage}}, stats,
+                               provenance
+
+The provenance records (mapping.data.provenance: the data, this folder's key, the group and
+its trips; a render's adds the field's record and its settings) are checked when a field or
+render is reused.
 
 <hash> covers what the optimisation depends on (ReconConfig.optimisation_dict: not the
 bev_* fields) and the segmentation cache it read, so a new BEV resolution or threshold
@@ -58,7 +63,11 @@ from engine.recon.model import SurfelModel
 from engine.recon.optimize import LOSS_NAMES, OptimiseRun, Reconstruction, make_reconstruction
 from engine.recon.views import ReconViews, make_views, resize_view
 from mapping.conventions import BEV, NUM_ROAD_CLASSES, PSEUDO_LABEL_PAD_PX, PSEUDO_LABEL_RESOLUTION, BevGrid
-from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json, config_hash, read_image, read_json
+from mapping.data.io import (
+    DataError, atomic_write_bytes, atomic_write_json, config_hash, confined, read_image, read_json,
+)  # fmt: skip
+from mapping.data.checkpoint import load_checkpoint
+from mapping.data.provenance import Provenance, check, optional
 from mapping.data.records import Trip
 from mapping.data.store import WorldStore
 from mapping.data.synthetic.gt import planar_pose
@@ -233,9 +242,32 @@ def render_settings(recon_cfg: ReconConfig, grid: BevGrid, pad_px: int) -> Rende
                           recon_cfg.bev_alpha_threshold, recon_cfg.bev_camera_height)
 
 
-def _read_result(out: Path, name: str) -> GroupResult:
-    return GroupResult(out, FieldRecord.from_json(read_json(out / "field.json"), str(out / "field.json")),
-                       RenderRecord.from_json(read_json(out / name / "index.json"), str(out / name / "index.json")))
+def _provenances(store: WorldStore, group: ReconGroup, out: Path, true_poses: bool,
+                 name: str) -> tuple[Provenance, Provenance]:
+    """What a group's field and its render `name` are built from (the data, the reconstruction folder's key,
+    the group and its trips; the render adds the field's record and its settings)."""
+    field = store.provenance.derived("reconstruction", cache=out.parent.name, group=group.name,
+                                     trips=list(group.trips), poses="true" if true_poses else "recorded")
+    return field, field.derived("bev", reconstruction=field.digest, render=name)
+
+
+def _read_checked(path: Path, expected: Provenance, record):
+    """A field.json / render index.json as its record, after checking what it was built from (when it records
+    it: before anything else, so a folder of other data is refused as such)."""
+    d = read_json(path)
+    found = optional(d, str(path))
+    if found is not None:
+        check(found, expected, str(path))
+    return record.from_json(d, str(path))
+
+
+def _read_field(out: Path, expected: Provenance) -> FieldRecord:
+    return _read_checked(out / "field.json", expected, FieldRecord)
+
+
+def _read_result(out: Path, name: str, field_prov: Provenance, render_prov: Provenance) -> GroupResult:
+    field = _read_field(out, field_prov)
+    return GroupResult(out, field, _read_checked(out / name / "index.json", render_prov, RenderRecord))
 
 
 def _save_field(path: Path, model: SurfelModel) -> None:
@@ -248,10 +280,7 @@ def _save_field(path: Path, model: SurfelModel) -> None:
 def _load_field(path: Path, poses: np.ndarray, cfg: ReconConfig, device: torch.device) -> SurfelModel:
     model = SurfelModel(build_surfel_grid(poses, cfg.spacing, cfg.radius), NUM_ROAD_CLASSES,
                         opacity_init=cfg.opacity_init, scale_init=cfg.scale_init, device=device)
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # torch raises several types for a corrupt or foreign file
-        raise DataError(f"{path}: not a readable surfel field ({e})") from e
+    state = load_checkpoint(path, "surfel field", map_location=device)
     mine = {k: tuple(v.shape) for k, v in model.named_parameters()}
     got = {k: tuple(v.shape) for k, v in state.items()} if isinstance(state, dict) else None
     if got != mine:
@@ -263,7 +292,8 @@ def _load_field(path: Path, poses: np.ndarray, cfg: ReconConfig, device: torch.d
 
 
 def _render(out: Path, name: str, settings: RenderSettings, model: SurfelModel, trips: list[Trip],
-            origin: np.ndarray, recon_cfg: ReconConfig, io_pool: cf.Executor | None = None) -> RenderRecord:
+            origin: np.ndarray, recon_cfg: ReconConfig, provenance: Provenance,
+            io_pool: cf.Executor | None = None) -> RenderRecord:
     """Render and store every keyframe's BEV (files written by io_pool's threads when given), then index.json."""
     grid, pad_px = settings.grid.grid(), settings.grid.pad_px
     padded, keyframes, writes = grid.padded(pad_px), {}, []
@@ -283,7 +313,8 @@ def _render(out: Path, name: str, settings: RenderSettings, model: SurfelModel, 
     for w in writes:
         w.result()  # re-raises a failed write
     seconds = time.perf_counter() - t0
-    render = RenderRecord(name, settings, keyframes, RenderStats(seconds, seconds / max(len(keyframes), 1)))
+    render = RenderRecord(name, settings, keyframes, RenderStats(seconds, seconds / max(len(keyframes), 1)),
+                          provenance=provenance)
     atomic_write_json(out / name / "index.json", render.to_json())
     return render
 
@@ -301,6 +332,7 @@ class _Job:
     segment_seconds: float
     load_seconds: float
     memory: PeakMemory | None  # per-group peak memory (one group at a time only)
+    provenance: tuple[Provenance, Provenance]  # of the field and of the render (_provenances)
 
 
 def _group_folder(store, group: ReconGroup, recon_cfg, seg_cfg, data_root, true_poses: bool) -> Path:
@@ -308,7 +340,7 @@ def _group_folder(store, group: ReconGroup, recon_cfg, seg_cfg, data_root, true_
 
 
 def _prepare(store: WorldStore, group: ReconGroup, recon_cfg: ReconConfig, seg_cfg: SegmenterConfig, data_root,
-             device: torch.device, true_poses: bool, measure_memory: bool) -> _Job:
+             device: torch.device, true_poses: bool, measure_memory: bool, name: str) -> _Job:
     """Segment (or reuse) the group's trips, load its views and LiDAR, make its reconstruction."""
     out = _group_folder(store, group, recon_cfg, seg_cfg, data_root, true_poses)
     trips = [with_poses(store.trip(group.location, t), true_poses) for t in group.trips]
@@ -322,14 +354,16 @@ def _prepare(store: WorldStore, group: ReconGroup, recon_cfg: ReconConfig, seg_c
     poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
     recon = make_reconstruction(poses, views, recon_cfg, load_lidar(store, trips, origin), NUM_ROAD_CLASSES)
     t_load = time.perf_counter() - t0
-    return _Job(group, out, trips, origin, recon, OptimiseRun(recon, out / "checkpoint.pt"), t_seg, t_load, memory)
+    return _Job(group, out, trips, origin, recon, OptimiseRun(recon, out / "checkpoint.pt"), t_seg, t_load, memory,
+                _provenances(store, group, out, true_poses, name))
 
 
 def _finish(job: _Job, name: str, settings: RenderSettings, recon_cfg: ReconConfig, concurrent: int,
             process_memory: PeakMemory | None, io_pool, true_poses: bool, device: torch.device) -> GroupResult:
     """After the group's last step: stats, BEV renders, the field and field.json, the checkpoint removed."""
     optimised = job.run.finish(concurrent)
-    render = _render(job.out, name, settings, job.recon.model, job.trips, job.origin, recon_cfg, io_pool)
+    field_prov, render_prov = job.provenance
+    render = _render(job.out, name, settings, job.recon.model, job.trips, job.origin, recon_cfg, render_prov, io_pool)
     if job.memory is not None:
         job.memory.__exit__(None, None, None)
         peak = job.memory.peak_mib
@@ -341,7 +375,7 @@ def _finish(job: _Job, name: str, settings: RenderSettings, recon_cfg: ReconConf
                        str(device), r.use_lidar)
     g = job.group
     field = FieldRecord(g.name, g.location, tuple(g.trips), "true" if true_poses else "recorded",
-                        tuple(float(x) for x in job.origin), FIELD_FILE, stats)
+                        tuple(float(x) for x in job.origin), FIELD_FILE, stats, provenance=field_prov)
     _save_field(job.out / FIELD_FILE, r.model)
     atomic_write_json(job.out / "field.json", field.to_json())
     (job.out / "checkpoint.pt").unlink(missing_ok=True)
@@ -374,15 +408,16 @@ def reconstruct_groups(store: WorldStore, groups: list[ReconGroup], recon_cfg: R
     todo = collections.deque()
     for group in groups:
         out = _group_folder(store, group, recon_cfg, seg_cfg, data_root, true_poses)
+        field_prov, render_prov = _provenances(store, group, out, true_poses, name)
         if (out / "field.json").is_file() and (out / name / "index.json").is_file():
-            yield _read_result(out, name)
+            yield _read_result(out, name, field_prov, render_prov)
         elif (out / "field.json").is_file():  # optimised before: render the new settings from the stored field
-            field = FieldRecord.from_json(read_json(out / "field.json"), str(out / "field.json"))
+            field = _read_field(out, field_prov)
             origin = np.asarray(field.origin, dtype=np.float64)
             trips = [with_poses(store.trip(group.location, t), true_poses) for t in group.trips]
             poses = np.concatenate([_local(np.stack([f.ego_to_world for f in t.frames]), origin) for t in trips])
             model = _load_field(out / FIELD_FILE, poses, recon_cfg, device)
-            yield GroupResult(out, field, _render(out, name, settings, model, trips, origin, recon_cfg))
+            yield GroupResult(out, field, _render(out, name, settings, model, trips, origin, recon_cfg, render_prov))
         else:
             todo.append(group)
     if not todo:
@@ -390,7 +425,8 @@ def reconstruct_groups(store: WorldStore, groups: list[ReconGroup], recon_cfg: R
     from tqdm import tqdm  # noqa: PLC0415 (only the optimisation loop shows progress)
 
     overlap = concurrent > 1
-    prep = lambda g: _prepare(store, g, recon_cfg, seg_cfg, data_root, device, true_poses, not overlap)  # noqa: E731
+    prep = lambda g: _prepare(store, g, recon_cfg, seg_cfg, data_root, device, true_poses, not overlap,  # noqa: E731
+                              name)
     loader = cf.ThreadPoolExecutor(1, thread_name_prefix="recon-load") if overlap else None
     io_pool = cf.ThreadPoolExecutor(io_workers, thread_name_prefix="bev-write") if io_workers else None
     process_memory = PeakMemory(device, reset=False).__enter__() if overlap else None

@@ -18,6 +18,7 @@ or malformed field is a DataError naming the file.
 from __future__ import annotations
 
 import os
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +27,8 @@ import numpy as np
 
 from engine.recon.records import OptimiseStats
 from mapping.conventions import BevGrid
-from mapping.data.io import DataError
+from mapping.data.io import DataError, confined
+from mapping.data.provenance import Provenance, optional
 
 RECON_VERSION = 2  # 2: field kept, renders keyed by their own settings
 LABEL_EVAL_VERSION = 1
@@ -98,17 +100,19 @@ class FieldRecord:
     field: str  # the parameters' file, relative to the group folder
     stats: FieldStats
     version: int = RECON_VERSION
+    provenance: Provenance | None = None  # what the field was built from (None: written before records existed)
 
     def to_json(self) -> dict:
-        return {"version": self.version, "group": self.group, "location": self.location, "trips": list(self.trips),
-                "poses": self.poses, "origin": list(self.origin), "field": self.field, "stats": self.stats.to_json()}
+        d = {"version": self.version, "group": self.group, "location": self.location, "trips": list(self.trips),
+             "poses": self.poses, "origin": list(self.origin), "field": self.field, "stats": self.stats.to_json()}
+        return d if self.provenance is None else {**d, "provenance": self.provenance.to_json()}
 
     @classmethod
     def from_json(cls, d: Mapping, where: str = "field.json") -> "FieldRecord":
         with _Parse(where):
             return cls(str(d["group"]), str(d["location"]), tuple(str(t) for t in d["trips"]), str(d["poses"]),
                        tuple(float(x) for x in d["origin"]), str(d["field"]), FieldStats.from_json(d["stats"]),
-                       int(d["version"]))
+                       int(d["version"]), optional(d, where))
 
 
 @dataclass(frozen=True)
@@ -172,12 +176,14 @@ class RenderRecord:
     keyframes: dict[str, KeyframeRender]
     stats: RenderStats
     version: int = RECON_VERSION
+    provenance: Provenance | None = None  # the field's record and these settings (None: written before records)
 
     def to_json(self) -> dict:
-        return {"version": self.version, "name": self.name, "settings": self.settings.to_json(),
-                "keyframes": {t: {"trip": k.trip, "file": k.file, "coverage": k.coverage}
-                              for t, k in self.keyframes.items()},
-                "stats": {"bev_seconds": self.stats.bev_seconds, "bev_per_keyframe_s": self.stats.bev_per_keyframe_s}}
+        d = {"version": self.version, "name": self.name, "settings": self.settings.to_json(),
+             "keyframes": {t: {"trip": k.trip, "file": k.file, "coverage": k.coverage}
+                           for t, k in self.keyframes.items()},
+             "stats": {"bev_seconds": self.stats.bev_seconds, "bev_per_keyframe_s": self.stats.bev_per_keyframe_s}}
+        return d if self.provenance is None else {**d, "provenance": self.provenance.to_json()}
 
     @classmethod
     def from_json(cls, d: Mapping, where: str = "index.json") -> "RenderRecord":
@@ -187,7 +193,7 @@ class RenderRecord:
             st = d.get("stats", {})
             return cls(str(d["name"]), RenderSettings.from_json(d["settings"]), kf,
                        RenderStats(_opt(st, "bev_seconds", float), _opt(st, "bev_per_keyframe_s", float)),
-                       int(d["version"]))
+                       int(d["version"]), optional(d, where))
 
 
 @dataclass(frozen=True)
@@ -206,8 +212,8 @@ class StoredBev:
         try:
             with np.load(path, allow_pickle=False) as z:
                 return cls(*(z[k] for k in cls.FIELDS))
-        except (OSError, ValueError, KeyError, EOFError) as e:
-            raise DataError(f"{path}: not a readable BEV render ({e})") from e
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # BadZipFile: truncated
+            raise DataError(f"{path}: not a readable BEV render ({type(e).__name__}: {e})") from e
 
 
 @dataclass(frozen=True)
@@ -230,7 +236,11 @@ class GroupResult:
         entry = self.render.keyframes.get(token)
         if entry is None:
             raise KeyError(f"{self.root}: no keyframe {token!r} in render {self.render.name!r}")
-        return StoredBev.read(self.root / entry.file)
+        return StoredBev.read(self.bev_path(token))
+
+    def bev_path(self, token: str) -> Path:
+        """The stored render of a keyframe of this render (its reference must stay inside the group folder)."""
+        return confined(self.root, self.render.keyframes[token].file, f"{self.root}: keyframe {token!r} file")
 
 
 # ------------------------------------------------------------------------------------------------

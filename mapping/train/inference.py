@@ -13,6 +13,8 @@ Files written into PredictConfig.out_dir:
   MapTR map frame (mapping.labels.export_maptr.maptr_from_ego_pose);
 - gt.json, and masks.npz when the label store covers every sample: the evaluator's other inputs,
   so `scripts/evaluate.py --pred predictions.json --gt gt.json [--masks masks.npz]` scores them again;
+  each records the data it was made from (mapping.eval.io provenance: `<file>.provenance.json` beside
+  the JSON files, an entry in masks.npz), which evaluate.py checks;
 - eval.json / eval.md: Chamfer AP, full range (and observed area with masks);
 - figures/<token>.png: GT | pseudo-label | prediction over the observed mask (mapping.viz.predictions),
   for `figures` samples spread over the split.
@@ -30,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
 from mapping.configs import to_dataclass
+from mapping.data.checkpoint import load_checkpoint
 from mapping.data.io import DataError, atomic_write_json
 from mapping.eval.chamfer_ap import ChamferApResult, markdown_table
 from mapping.eval.io import save_ground_truth, save_masks, save_predictions, write_results
@@ -84,10 +87,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict, dict]:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"--checkpoint: no checkpoint file at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises several types for a damaged or foreign file
-        raise DataError(f"{path}: not a readable training checkpoint ({type(e).__name__}: {e})") from e
+    ckpt = load_checkpoint(path, "--checkpoint")  # the one weights-only loader: errors name the file
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict):
         raise DataError(f"{path}: not a training checkpoint (no 'model' state_dict)")
     config = ckpt.get("config")
@@ -164,6 +164,8 @@ def predict_split(pc: PredictConfig) -> PredictOutputs:
     preds = predict(model, loader, device, pc.max_predictions or train.eval_max_predictions, amp, progress=True)
     gt = dataset.ground_truth()
     labels = label_store_for(cfg, pc.labels)
+    if labels is not None:
+        labels.check_data(store.provenance, "predict labels")  # a store of other data would draw wrong masks
     covered = {t: labels.read(t) for t in gt if t in labels} if labels is not None else {}
     grid = labels.grid if labels is not None else None
     masks = {t: BevMask(label.mask, grid) for t, label in covered.items()}
@@ -172,13 +174,15 @@ def predict_split(pc: PredictConfig) -> PredictOutputs:
 
     out = Path(pc.out_dir) if pc.out_dir else Path(pc.checkpoint).resolve().parent.parent / "predictions" / pc.split
     written = [out / "predictions.json", out / "gt.json", out / "nuscmap_results.json"]
-    save_predictions(written[0], preds)
-    save_ground_truth(written[1], gt)
+    made_from = store.provenance  # the evaluator checks that its inputs record the same data (mapping.eval.io)
+    save_predictions(written[0], preds, provenance=made_from)
+    save_ground_truth(written[1], gt, provenance=made_from)
+    written += [Path(f"{written[0]}.provenance.json"), Path(f"{written[1]}.provenance.json")]
     frames = {k.sample.token: k for k in dataset.frames}
     maptr_from = {t: maptr_from_ego_pose(frames[t].sample.ego_to_world, frames[t].lidar_to_ego) for t in preds}
     atomic_write_json(written[2], maptr_results(preds, maptr_from))
     if full_masks is not None:
-        save_masks(out / "masks.npz", full_masks)
+        save_masks(out / "masks.npz", full_masks, provenance=made_from)
         written.append(out / "masks.npz")
     table = markdown_table(list(results), per_threshold=True)
     write_results(out / "eval.json", {r.mode: r.to_dict() for r in results}, out / "eval.md", table)
