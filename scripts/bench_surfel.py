@@ -32,51 +32,27 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
-import time
-from dataclasses import replace
 
 import numpy as np
 import torch
 
-from engine.kernels.surfel_project import bin_splats
+from benchmarks.harness import median_time
+from benchmarks.surfel_scenes import (
+    FULL, SMALL, _cotangents, bev_scene, crop_rows, fwd_bwd, fwd_loss_bwd, perspective_scene,
+)  # fmt: skip
+from engine.kernels.surfel_api import check_surfels, make_views
+from engine.kernels.surfel_binning import bin_splats
 from engine.kernels.surfel_raster import (
     OrthoCameras,
     PerspectiveCameras,
-    _render_surfels,
-    check_surfels,
-    make_views,
     project_splats_bwd,
     rasterize_splats_bwd,
     rasterize_splats_fwd,
     render_splats_fwd,
     render_surfels,
 )
-from mapping.conventions import PSEUDO_LABEL_PAD_PX, BevGrid, pseudo_label_grid
-
-FULL = dict(width=800, height=225, f=633.0, spacing=0.05, total=1_800_000, patch=(3.5, 11.5, 3.5),
-            bev_grid=pseudo_label_grid().padded(PSEUDO_LABEL_PAD_PX), band=(160.0, 7.0))
-SMALL = dict(width=200, height=56, f=158.0, spacing=0.2, total=60_000, patch=(3.5, 11.5, 3.5),
-             bev_grid=BevGrid((-34.0, 34.0), (-19.0, 19.0), 0.2), band=(80.0, 7.0))
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize(device)
-
-
-def median_time(fn, device: str, warmup: int, reps: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
+from engine.kernels.surfel_twin import _render_surfels
+from mapping.conventions import BevGrid
 
 def copy_bandwidth(device: str, mbytes: int) -> float:
     """GB/s of a device-to-device copy (read + write counted)."""
@@ -84,86 +60,6 @@ def copy_bandwidth(device: str, mbytes: int) -> float:
     y = torch.empty_like(x)
     t = median_time(lambda: y.copy_(x), device, 3, 10)
     return 2 * x.numel() * 4 / t / 1e9
-
-
-def _surfels(xy, z, rng, spacing, channels, device):
-    n = len(xy)
-    means = np.column_stack([xy, z]).astype(np.float32)
-    quats = np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (n, 1)) + rng.normal(0, 0.03, (n, 4)).astype(np.float32)
-    scales = (0.6 * spacing * rng.uniform(0.8, 1.2, (n, 2))).astype(np.float32)  # RoGS init 0.6 x spacing
-    opac = rng.uniform(0.5, 0.99, n).astype(np.float32)
-    feats = rng.uniform(0.0, 1.0, (n, channels)).astype(np.float32)
-    return [torch.from_numpy(a).to(device) for a in (means, quats, scales, opac, feats)]
-
-
-def _grid(x0, x1, y0, y1, s):
-    gx, gy = np.meshgrid(np.arange(x0, x1, s), np.arange(y0, y1, s), indexing="ij")
-    return np.column_stack([gx.ravel(), gy.ravel()])
-
-
-def perspective_scene(cfg, channels, device, seed=0):
-    """Camera 1.5 m above the world origin looking along +x; road patch in front, the rest culled."""
-    rng = np.random.default_rng(seed)
-    s = cfg["spacing"]
-    x0, x1, half = cfg["patch"]
-    patch = _grid(x0, x1, -half, half, s)
-    rest = cfg["total"] - len(patch)
-    behind = _grid(-1.0 - rest * 0.7 * s * s / 14.0, -1.0, -7.0, 7.0, s)[: int(0.7 * rest)]
-    far = _grid(90.0, 90.0 + rest * 0.2 * s * s / 14.0 + 1.0, -7.0, 7.0, s)[: int(0.2 * rest)]
-    side_n = rest - len(behind) - len(far)  # in front but beside the view: full projection, then culled
-    side_y = rng.choice([-1, 1], side_n) * rng.uniform(40.0, 60.0, side_n)
-    side = np.column_stack([rng.uniform(4.0, 40.0, side_n), side_y])
-    xy = np.concatenate([patch, behind, far, side])
-    params = _surfels(xy, rng.normal(0.0, 0.01, len(xy)), rng, s, channels, device)
-    f, w, h = cfg["f"], cfg["width"], cfg["height"]
-    k = np.array([[f, 0.0, w / 2], [0.0, f, 0.0], [0.0, 0.0, 1.0]])
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # OpenCV axes in the world
-    c2w[:3, 3] = [0.0, 0.0, 1.5]
-    cams = PerspectiveCameras.from_cam_to_world(k[None], c2w[None], w, h, near=0.5, far=80.0, device=device)
-    return params, cams
-
-
-def bev_scene(cfg, channels, device, seed=0):
-    rng = np.random.default_rng(seed)
-    s = cfg["spacing"]
-    half_len, half_w = cfg["band"]
-    xy = _grid(-half_len, half_len, -half_w, half_w, s)
-    params = _surfels(xy, rng.normal(0.0, 0.01, len(xy)), rng, s, channels, device)
-    cams = OrthoCameras.bev(np.eye(4), cfg["bev_grid"], camera_height=50.0, device=device)
-    return params, cams
-
-
-def crop_rows(cams, rows: int):
-    """The same view restricted to its middle `rows` rows (for the scaled twin timing)."""
-    r0 = (cams.height - rows) // 2
-    shift = torch.eye(4, dtype=cams.world_to_cam.dtype, device=cams.world_to_cam.device)
-    # ortho: pixel y = Y / mpp + H / 2; a new height h' with centre at the band's centre
-    shift[1, 3] = -((r0 + rows / 2) - cams.height / 2) * cams.metres_per_pixel
-    return replace(cams, world_to_cam=shift @ cams.world_to_cam, height=rows)
-
-
-def _cotangents(out, seed=0):
-    g = torch.Generator(device="cpu").manual_seed(seed)
-    names = ("features", "depth", "alpha")
-    return {n: torch.randn(getattr(out, n).shape, generator=g).to(getattr(out, n)) for n in names}
-
-
-def fwd_bwd(render, params, cams, cot, **kw):
-    """Forward, then backward of the given cotangents of features, depth and alpha (the renderer's cost)."""
-    ps = [p.detach().requires_grad_(True) for p in params]
-    out = render(*ps, cams, **kw)
-    torch.autograd.backward([getattr(out, n) for n in cot], list(cot.values()))
-    return ps
-
-
-def fwd_loss_bwd(render, params, cams, cot, **kw):
-    """Forward, the linear loss sum(output * cotangent) and its backward (adds ~20 small torch ops)."""
-    ps = [p.detach().requires_grad_(True) for p in params]
-    out = render(*ps, cams, **kw)
-    loss = sum((getattr(out, n) * c).sum() for n, c in cot.items())
-    loss.backward()
-    return ps
 
 
 def stage_times(params, cams, device, warmup, reps):
@@ -190,7 +86,8 @@ def stage_times(params, cams, device, warmup, reps):
         "raster_fwd_ms": median_time(lambda: rasterize_splats_fwd(feats, views, binning), device, warmup, reps) * 1e3,
         "raster_bwd_ms": median_time(lambda: rasterize_splats_bwd(feats, views, binning, depth, alpha, T, last, *g),
                                      device, warmup, reps) * 1e3,
-        "project_bwd_ms": median_time(lambda: project_splats_bwd(grad_slot, quats, scales, feats, views, binning),
+        "project_bwd_ms": median_time(lambda: project_splats_bwd(grad_slot, means, quats, scales, opac, feats, views,
+                                                                 binning),
                                       device, warmup, reps) * 1e3,
     }
     return stats, times
@@ -205,6 +102,50 @@ def traffic_bytes(params, cams, visible: int):
     return fwd, bwd
 
 
+def graph_fwd_bwd(params, cams, cot, dev, warmup: int, reps: int) -> dict:
+    """Forward + backward captured as one CUDA graph (as the reconstruction step replays it): the median ms of a
+    replay, and its outputs and gradients against an eager call's (max relative difference)."""
+    from engine.kernels.launch import cuda_graph_capture
+    from engine.kernels.surfel_binning import deferred_key_checks
+
+    stream = torch.cuda.Stream(dev)
+    ps = [p.detach().clone().requires_grad_(True) for p in params]  # the graph's static inputs
+    names = list(cot)
+
+    def step():
+        out = render_surfels(*ps, cams)
+        torch.autograd.backward([getattr(out, n) for n in names], [cot[n] for n in names])
+        return out
+
+    stream.wait_stream(torch.cuda.current_stream(dev))
+    with torch.cuda.stream(stream):  # eager first, on the capture stream: loads, buffers, the key capacity
+        for _ in range(3):
+            for p in ps:
+                p.grad = None
+            out = step()
+    torch.cuda.synchronize(dev)
+    ref = [getattr(out, n).detach().clone() for n in names] + [p.grad.clone() for p in ps]
+    for p in ps:
+        p.grad = None
+    graph = torch.cuda.CUDAGraph()
+    with cuda_graph_capture(graph, stream):
+        with deferred_key_checks() as checks:
+            out = render_surfels(*ps, cams)
+        torch.autograd.backward([getattr(out, n) for n in names], [cot[n] for n in names])
+
+    def replay():
+        with torch.cuda.stream(stream):
+            graph.replay()
+
+    replay()
+    torch.cuda.synchronize(dev)
+    got = [getattr(out, n) for n in names] + [p.grad for p in ps]
+    rel = max(float((a - b).double().norm() / b.double().norm().clamp_min(1e-30)) for a, b in zip(got, ref))
+    overflow = any(int(c.num_keys().item()) > c.capacity for c in checks)
+    return {"warp_fwd_bwd_graph_ms": 1e3 * median_time(replay, dev, warmup, reps), "graph_max_rel_diff": rel,
+            "graph_ok": rel < 1e-4 and not overflow}  # float32 sums added by atomics in another order
+
+
 def bench_case(name, params, cams, args, ref_cams=None):
     dev = args.device
     warm, reps, rreps = args.warmup, args.reps, args.ref_reps
@@ -214,6 +155,13 @@ def bench_case(name, params, cams, args, ref_cams=None):
         t_fwd = median_time(lambda: render_surfels(*params, cams), dev, warm, reps)
     t_fb = median_time(lambda: fwd_bwd(render_surfels, params, cams, cot), dev, warm, reps)
     t_fb_loss = median_time(lambda: fwd_loss_bwd(render_surfels, params, cams, cot), dev, warm, reps)
+    graph = {}
+    if dev.startswith("cuda"):
+        try:
+            graph = graph_fwd_bwd(params, cams, cot, dev, warm, reps)
+        except Exception as e:  # noqa: BLE001 (a failed capture is a FAIL in the table, not a crash)
+            graph = {"warp_fwd_bwd_graph_ms": float("nan"), "graph_ok": False,
+                     "graph_error": f"{type(e).__name__}: {e}"}
     blk = dict(pixel_block=args.ref_block)
     with torch.no_grad():
         out = render_surfels(*params, cams)
@@ -232,7 +180,7 @@ def bench_case(name, params, cams, args, ref_cams=None):
         ref_fwd_ms=t_ref_fwd * 1e3,
         ref_fwd_bwd_ms=t_ref_fb * 1e3, ref_fwd_bwd_scaled_from_rows=rc.height if ref_cams is not None else None,
         speedup_fwd=t_ref_fwd / t_fwd, speedup_fwd_bwd=t_ref_fb / t_fb, **stages,
-        fwd_gbps=fwd_b / t_fwd / 1e9, fwd_bwd_gbps=(fwd_b + bwd_b) / t_fb / 1e9, max_abs_err_vs_twin=err,
+        fwd_gbps=fwd_b / t_fwd / 1e9, fwd_bwd_gbps=(fwd_b + bwd_b) / t_fb / 1e9, max_abs_err_vs_twin=err, **graph,
     )
 
 
@@ -317,6 +265,8 @@ def main() -> int:
     by = {r["case"]: r for r in rows}
     result["targets"] = {  # the issue's GPU targets, evaluated on whatever device ran
         "persp_fwd_bwd_under_1ms": all(by[c]["warp_fwd_bwd_ms"] < 1.0 for c in ("persp_c3", "persp_c6")),
+        "persp_fwd_bwd_graph_under_1ms": all(by[c].get("warp_fwd_bwd_graph_ms", 1e9) < 1.0
+                                             for c in ("persp_c3", "persp_c6")),
         "bev_fwd_under_2ms": by["bev_c6"]["warp_fwd_ms"] < 2.0,
         "speedup_at_least_20x": all(min(r["speedup_fwd"], r["speedup_fwd_bwd"]) >= 20 for r in rows),
     }
@@ -326,19 +276,23 @@ def main() -> int:
     print("targets:", json.dumps(result["targets"]))
     print(f"\ndevice: {result['device']}   copy bandwidth: {result['copy_gbps']:.1f} GB/s   "
           f"(times: medians in ms; twin fwd+bwd of bev scaled from {ref_rows} rows)")
-    head = ["case", "WxH", "C", "surfels", "visible", "keys", "warp fwd", "warp f+b", "f+b+loss", "twin fwd", "twin f+b",
+    head = ["case", "WxH", "C", "surfels", "visible", "keys", "warp fwd", "warp f+b", "graph f+b", "f+b+loss",
+            "twin fwd", "twin f+b",
             "x fwd", "x f+b", "bin", "ras fwd", "ras bwd", "proj bwd", "GB/s f+b", "% copy"]
     print(" | ".join(head))
     for r in rows:
         vals = [r["case"], f"{r['width']}x{r['height']}", r["channels"], r["surfels"], r["visible"], r["tile_keys"],
-                f"{r['warp_fwd_ms']:.3f}", f"{r['warp_fwd_bwd_ms']:.3f}", f"{r['warp_fwd_loss_bwd_ms']:.3f}",
+                f"{r['warp_fwd_ms']:.3f}", f"{r['warp_fwd_bwd_ms']:.3f}",
+                f"{r['warp_fwd_bwd_graph_ms']:.3f}" + ("" if r["graph_ok"] else " FAIL") if "graph_ok" in r else "-",
+                f"{r['warp_fwd_loss_bwd_ms']:.3f}",
                 f"{r['ref_fwd_ms']:.1f}",
                 f"{r['ref_fwd_bwd_ms']:.1f}", f"{r['speedup_fwd']:.0f}", f"{r['speedup_fwd_bwd']:.0f}",
                 f"{r['bin_ms']:.3f}", f"{r['raster_fwd_ms']:.3f}", f"{r['raster_bwd_ms']:.3f}",
                 f"{r['project_bwd_ms']:.3f}", f"{r['fwd_bwd_gbps']:.1f}",
                 f"{100 * r['fwd_bwd_gbps'] / result['copy_gbps']:.1f}"]
         print(" | ".join(str(v) for v in vals))
-    return 0 if check.get("passed", True) else 1
+    graphs = all(r.get("graph_ok", True) for r in rows)
+    return 0 if check.get("passed", True) and graphs else 1
 
 
 if __name__ == "__main__":

@@ -199,10 +199,16 @@ def _checkpoint(kind: str, entry: str = "init_from") -> Callable[[Path], Callabl
 
 def _bev(setup_file: Callable[[Path], dict]) -> Callable[[Path], Callable]:
     def setup(root: Path) -> Callable:
-        from mapping.labels.reconstruct import GroupResult
+        from mapping.labels.records import FieldRecord, GroupResult, RenderRecord
 
-        index = setup_file(root)
-        return lambda: GroupResult(root / "group", index).bev(KF)
+        keyframes = {t: {"trip": "trip0", "coverage": 0.5, **k} for t, k in setup_file(root)["keyframes"].items()}
+        grid = {"x_range": [0.0, 2.0], "y_range": [0.0, 2.0], "resolution": 0.5, "pad_px": 0}
+        render = RenderRecord.from_json({"version": 2, "name": "bev", "keyframes": keyframes,
+                                         "settings": {"grid": grid, "alpha_threshold": 0.5, "camera_height": 10.0}})
+        field = FieldRecord.from_json({"version": 2, "group": "group", "location": "loc0", "trips": ["trip0"],
+                                       "poses": "recorded", "origin": [0.0, 0.0, 0.0], "field": "field.pt",
+                                       "stats": {"steps": 1, "seconds": 1.0, "it_per_s": 1.0, "losses": {}}})
+        return lambda: GroupResult(root / "group", field, render).bev(KF)
 
     return setup
 

@@ -148,14 +148,18 @@ def test_reconstruction_cache_records_are_checked(tmp_path):
     b = WorldStore.open(write_tiny_world(tmp_path / "b" / "world", keyframes=3))
     group = rc.plan_groups(a, RECON)[0]
     grid, pad = rc.bev_grid(RECON)
-    name = f"bev-{config_hash(rc.render_settings(RECON, grid, pad), 8)}"
+    settings = rc.render_settings(RECON, grid, pad)
+    name = f"bev-{config_hash(settings.to_json(), 8)}"
     out = rc.recon_root(a, RECON, SEG, tmp_path) / group.name
     field = a.provenance.derived("reconstruction", cache=out.parent.name, group=group.name, trips=list(group.trips),
                                  poses="recorded")
     render = field.derived("bev", reconstruction=field.digest, render=name)
-    atomic_write_json(out / "field.json", {"group": group.name, "stats": {}, "provenance": field.to_json()})
-    atomic_write_json(out / name / "index.json", {"name": name, "settings": {"grid": {}}, "keyframes": {},
-                                                  "stats": {}, "provenance": render.to_json()})  # fmt: skip
+    stats = {"steps": 1, "seconds": 1.0, "it_per_s": 1.0, "losses": {}}
+    atomic_write_json(out / "field.json", {"version": 2, "group": group.name, "location": group.location,
+                                           "trips": list(group.trips), "poses": "recorded", "origin": [0.0] * 3,
+                                           "field": "field.pt", "stats": stats, "provenance": field.to_json()})
+    atomic_write_json(out / name / "index.json", {"version": 2, "name": name, "settings": settings.to_json(),
+                                                  "keyframes": {}, "stats": {}, "provenance": render.to_json()})
     assert rc.reconstruct_group(a, group, RECON, SEG, tmp_path).root == out  # the records match: reused
     with pytest.raises(ProvenanceError, match=rf"field.json: built from world \(data hash {a.provenance.data_hash}"):
         rc.reconstruct_group(b, rc.plan_groups(b, RECON)[0], RECON, SEG, tmp_path)
