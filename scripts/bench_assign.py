@@ -3,7 +3,7 @@
 Problems: 50 queries x 20 points; 5-25 pseudo-labels, some of them fragments of one
 element interrupted by the mask; 0-8 predictions split into 2-3 subsegments (most of
 them predictions of a fragmented element, the rest distractors), others with 0-1
-subsegments. Costs come from mapping.train.costs (timed separately).
+subsegments. Costs come from mapping.train.assign.costs (timed separately).
 
 Timed on the same problems (one AssignmentProblem = one sample and decoder layer):
 - hungarian: plain one-to-one training (assign mask_aware=False);
@@ -46,8 +46,8 @@ from ortools.sat.python import cp_model
 from scipy.optimize import linear_sum_assignment
 
 from mapping.conventions import BEV, NUM_POINTS, normalize_points
-from mapping.train.assign import AssignConfig, assign, assign_batch
-from mapping.train.costs import AssignmentProblem, CostConfig, build_problem, build_problems, stack_subsegments
+from mapping.train.assign import AssignConfig, AssignmentProblem, CostConfig, assign, assign_batch
+from mapping.train.assign.costs import build_problem, build_problems, stack_subsegments
 
 Q = 50
 

@@ -49,7 +49,7 @@ def score(labels_dir: str | Path, world_dir: str | Path) -> dict:
     missing = set(labels.coverage) - {s.token for s in gt.samples()}
     if missing:
         raise DataError(f"{world_dir}: no GT for {len(missing)} labelled keyframes, e.g. {sorted(missing)[0]}")
-    return {**label_eval(labels, gt), "gt_world": str(gt.root)}
+    return {**label_eval(labels, gt, made_on=made_on).to_json(), "gt_world": str(gt.root)}
 
 
 def main() -> None:

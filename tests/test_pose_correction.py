@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 
 import mapping.labels.reconstruct as stage
 from engine.kernels.surfel_raster import PerspectiveCameras, render_surfels
-from engine.recon.config import ReconConfig
+from engine.recon.config import ReconConfig, StepEngine
 from engine.recon.optimize import make_reconstruction, optimise
 from engine.recon.pose import TripLayout, TripPoses, correction_matrices
 from engine.recon.pose_register import register_trips
@@ -148,7 +148,7 @@ def test_switched_off_or_single_trip_changes_nothing():
     cfg = dataclasses.replace(CFG, epochs=1)
     plain = make_reconstruction(poses, views, cfg, lidar)
     hooked = make_reconstruction(poses, views, cfg, lidar, trips=layout)  # the layout is ignored when off
-    assert hooked.poses is None
+    assert hooked.poses is None and hooked.fused and plain.fused  # off: the default (fused) step engine
     optimise(plain, progress=False)
     optimise(hooked, progress=False)
     for k, v in plain.model.state_dict().items():
@@ -160,6 +160,23 @@ def test_switched_off_or_single_trip_changes_nothing():
     one = TripLayout(np.zeros(views.num_views, int), np.zeros((1, 2)), np.zeros(len(lidar), int))
     assert make_reconstruction(poses, views, dataclasses.replace(cfg, pose_correction=True), lidar,
                                trips=one).poses is None  # one trip: nothing to correct
+
+
+def test_pose_correction_steps_on_the_torch_engine():
+    # the hooks live in the torch engine's step: a corrected reconstruction runs it whatever recon.engine asks
+    poses, views, lidar, layout, _ = _two_trips(OFF)
+    on = dataclasses.replace(CFG, epochs=1, pose_correction=True, pose_start=0.0)
+    assert on.engine.fused
+    asked_fused = make_reconstruction(poses, views, on, lidar, trips=layout)
+    torch_engine = make_reconstruction(poses, views, dataclasses.replace(on, engine=StepEngine(fused=False)), lidar,
+                                       trips=layout)
+    assert not asked_fused.fused and asked_fused.cull is None and asked_fused.graph is None
+    optimise(asked_fused, progress=False)
+    optimise(torch_engine, progress=False)
+    np.testing.assert_array_equal(asked_fused.poses.values(), torch_engine.poses.values())
+    assert np.abs(asked_fused.poses.values()[1]).max() > 0
+    for k, v in asked_fused.model.state_dict().items():
+        assert torch.equal(v, torch_engine.model.state_dict()[k]), k
 
 
 def test_checkpoint_resume_keeps_the_corrections(tmp_path):
@@ -210,6 +227,7 @@ def test_pipeline_stores_and_reuses_the_corrections(tmp_path):
     # a new render setting re-renders from field.pt at the stored corrections: the same BEVs as the first render
     again = stage.reconstruct_group(store, group, dataclasses.replace(rc, bev_alpha_threshold=0.5 + 1e-9), seg,
                                     tmp_path, progress=False)
-    assert again.index["render"] != res.index["render"]
-    for token in res.index["keyframes"]:
-        np.testing.assert_array_equal(again.bev(token)["classes"], res.bev(token)["classes"])
+    assert again.render.name != res.render.name
+    assert again.field.pose_corrections == res.field.pose_corrections
+    for token in res.keyframes:
+        np.testing.assert_array_equal(again.bev(token).classes, res.bev(token).classes)

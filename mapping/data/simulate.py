@@ -201,7 +201,7 @@ def _simulate(cfg: WorldConfig, root: Path, device: str, progress: bool) -> Worl
         "version": FORMAT_VERSION,
         "sim_version": SIM_VERSION,
         "hash": root.name.rsplit("-", 1)[-1],
-        "config": dataclasses.asdict(cfg),
+        "config": world_key(cfg)["world"],  # what the folder's hash covers (WorldStore.open checks it)
         "sensors": sensor_key(dataclasses.asdict(cfg), SIM_VERSION),
         **({"sensors_from": donor.name} if donor else {}),
         "locations": [{"name": loc.name, "split": loc.split, "trips": [p.token for p in ps]} for loc, ps in zip(locations, plans)],

@@ -28,7 +28,7 @@ from mapping.data.source import DataStore
 from mapping.data.store import WorldStore
 from mapping.geometry import BevMask
 from engine.recon.config import ReconConfig
-from mapping.labels.pipeline import LabelsConfig, label_store_root, make_pseudolabels
+from mapping.labels.pipeline import LabelsConfig, label_store_location, make_pseudolabels, open_label_store
 from mapping.labels.post import PostConfig
 from mapping.labels.segment_cache import segment_trip
 from mapping.labels.store import LabelStore
@@ -39,7 +39,8 @@ from mapping.train import ddp
 from mapping.train.assign import AssignConfig
 from mapping.train.config import LABEL_STORE_AUTO, DataConfig, TrainConfig
 from mapping.train.dataset import MapDataset, TargetSpec, centerline_targets, keyframes
-from mapping.train.matching import make_assigner
+from mapping.train.assign.matching import make_assigner
+from mapping.train.rundir import RunLock
 from mapping.train.subset import gt_subset
 from mapping.train.trainer import Trainer
 
@@ -51,6 +52,15 @@ def validation_masks(store: LabelStore, tokens: tuple[str, ...]) -> dict[str, Be
     if not tokens or not all(t in store for t in tokens):
         return None
     return {t: BevMask(store.read(t).mask, store.grid) for t in tokens}
+
+
+def eval_dataset(store: DataStore, data: DataConfig, spec: TargetSpec, split: str) -> MapDataset | None:
+    """The keyframes of a split as model inputs with GT targets and no auxiliary ones (None: no keyframes)."""
+    frames = keyframes(store, split)
+    if not frames:
+        return None
+    cfg = dataclasses.replace(data, targets="gt", label_store=None, pv_targets="none", depth_targets=False)
+    return MapDataset(store.root, frames, cfg, spec, train=False, centerlines=centerline_targets(store, cfg, split))
 
 
 def cached_segmentations(
@@ -83,7 +93,9 @@ def pseudo_label_store(
     """
     if data.label_store != LABEL_STORE_AUTO:
         try:
-            return LabelStore.open(data.label_store)
+            labels = LabelStore.open(data.label_store)
+            labels.check_data(store.provenance, "data.label_store")  # a store of another world or dataset
+            return labels
         except DataError as e:
             hint = f"set data.label_store={LABEL_STORE_AUTO} to build the pseudo-labels with mapping.labels.pipeline"
             raise DataError(f"data.label_store={data.label_store!r}: {e}; {hint}") from e
@@ -95,12 +107,12 @@ def pseudo_label_store(
     if data.train_split not in recon_cfg.splits:
         raise ValueError(f"data.label_store={LABEL_STORE_AUTO}: recon.splits {list(recon_cfg.splits)} must include "
                          f"data.train_split {data.train_split!r}")
-    root = label_store_root(store, recon_cfg, segmenter_cfg, post_cfg, data_root)
+    root, provenance = label_store_location(store, recon_cfg, segmenter_cfg, post_cfg, data_root)
     mode = "multi-trip" if recon_cfg.multi_trip else "single-trip"
     if (root / "index.json").is_file():
         if ctx.is_main:
             log.info("pseudo-labels (%s): reusing the complete store %s", mode, root)
-        return LabelStore.open(root)
+        return open_label_store(root, provenance)
     if ctx.is_main:
         log.info("pseudo-labels (%s): building %s on %s (%d process(es) share the groups)", mode, root, device,
                  ctx.world_size)
@@ -147,6 +159,8 @@ def build_trainer(
     """
     requested = "cuda" if device == "auto" and torch.cuda.is_available() else device
     ctx = ddp.init_from_env("cuda" if requested.startswith("cuda") else "cpu")
+    if train.log_dir and ctx.is_main:
+        RunLock.check(train.log_dir)  # a folder in use fails here, before labels are built; the Trainer takes it
     dev = ddp.device_for(ctx, device)
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True
@@ -174,14 +188,11 @@ def build_trainer(
         label_store=labels, segmenter=segmenter, segmentations=segmentations, seed=seed,
         centerlines=centerline_targets(store, data, data.train_split),
     )  # fmt: skip
-    val_frames = keyframes(store, data.val_split)
-    val_set, masks = None, None
-    if val_frames:
-        # validation needs model inputs only: GT targets, no auxiliary targets
-        val_cfg = dataclasses.replace(data, targets="gt", label_store=None, pv_targets="none", depth_targets=False)
-        val_set = MapDataset(store.root, val_frames, val_cfg, spec, train=False,
-                             centerlines=centerline_targets(store, val_cfg, data.val_split))  # fmt: skip
+    val_set = eval_dataset(store, data, spec, data.val_split)
+    masks, val_labels = None, None
+    if val_set is not None:
         masks = validation_masks(labels, val_set.tokens) if labels is not None else None
+        val_labels = {t: labels.read(t).vectors for t in masks} if masks else None  # for the figures
     if ctx.is_main:
         log.info(
             "train %s: %d samples (%s targets%s), val %d samples, device %s x %d",
@@ -190,7 +201,7 @@ def build_trainer(
             len(val_set) if val_set is not None else 0, dev, ctx.world_size,
         )  # fmt: skip
     return Trainer(
-        model, train_set, train, make_assigner(assign_cfg),
-        device=dev, val_set=val_set, val_masks=masks, ctx=ctx, seed=seed, config=config,
+        model, train_set, train, make_assigner(assign_cfg, dev),
+        device=dev, val_set=val_set, val_masks=masks, val_labels=val_labels, ctx=ctx, seed=seed, config=config,
         val_gt=val_set.ground_truth() if data.centerlines and val_set is not None else None,
     )  # fmt: skip
