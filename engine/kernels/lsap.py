@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from engine.kernels.device import on_torch_stream, warp_device
+from engine.kernels.launch import exec_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -279,9 +279,9 @@ def solve_lsap(
     args = [cost.contiguous(), table.to(torch.int32).contiguous(), transposed.to(torch.int32).contiguous(),
             row_on.to(torch.uint8).contiguous(), col_on.to(torch.uint8).contiguous(), out.u, out.v, *scratch,
             out.col4row, out.row4col, out.total, status]  # fmt: skip
-    device = warp_device(cost)
-    with on_torch_stream(device):
-        wp.launch(lsap_kernel, dim=count, inputs=[wp.from_torch(a, return_ctype=True) for a in args], device=device)
+    device, stream = exec_of(cost)  # torch's current stream
+    wp.launch(lsap_kernel, dim=count, inputs=[wp.from_torch(a, return_ctype=True) for a in args], device=device,
+              stream=stream)  # fmt: skip
     out.feasible.copy_(status == FEASIBLE)
     return out
 
@@ -306,10 +306,9 @@ def tight_duals(
         args = [cost.contiguous(), table.to(torch.int32).contiguous(), transposed.to(torch.int32).contiguous(),
                 row_on.to(torch.uint8).contiguous(), col_on.to(torch.uint8).contiguous(), solution.col4row,
                 solution.row4col, solution.u, solution.v, *out]  # fmt: skip
-        device = warp_device(cost)
-        with on_torch_stream(device):
-            wp.launch(lsap_duals_kernel, dim=count, inputs=[wp.from_torch(a, return_ctype=True) for a in args],
-                      device=device)  # fmt: skip
+        device, stream = exec_of(cost)  # torch's current stream
+        wp.launch(lsap_duals_kernel, dim=count, inputs=[wp.from_torch(a, return_ctype=True) for a in args],
+                  device=device, stream=stream)  # fmt: skip
     return out[3], out[4]
 
 
