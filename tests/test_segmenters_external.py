@@ -15,7 +15,8 @@ import pytest  # noqa: E402
 from mapping.conventions import RoadClass  # noqa: E402
 from mapping.data.io import DataError, read_image, write_image  # noqa: E402
 from mapping.semantics.label_dir import LabelDirSegmenter, label_relpath  # noqa: E402
-from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest, make_segmenter, segment_all  # noqa: E402
+from mapping.semantics.factory import make_segmenter  # noqa: E402
+from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest, segment_all  # noqa: E402
 from mapping.semantics.taxonomy import NUM_FINE_CLASSES, VISTAS_V2_NAMES, fine_id, remap_to_road  # noqa: E402
 
 ROAD = "construction--flat--road"

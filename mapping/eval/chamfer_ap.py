@@ -50,29 +50,11 @@ from mapping.conventions import (
     CENTERLINE_CLASS, ELEMENT_CLASS_NAMES, EVAL_RESAMPLE_POINTS, EVAL_THRESHOLDS_M, MAP_CLASS_NAMES,
 )  # fmt: skip
 from mapping.data.records import MapElement, VectorMap
+from mapping.eval.elements import ScoredElement
+from mapping.eval.observed import mask_elements, mask_scored_elements
 from mapping.geometry import BevMask, resample_polyline
 
 MAPTR_BUFFER_M = 2.0  # MapTR's custom_polyline_score(linewidth=2.): the candidate-pair filter
-
-
-@dataclass(frozen=True)
-class ScoredElement:
-    """A predicted map element with its confidence."""
-
-    cls: int  # mapping.conventions.MapClass, or CENTERLINE_CLASS
-    points: np.ndarray  # (N >= 2, 2) ego-frame metres; polygons closed (first == last)
-    score: float
-
-    def __post_init__(self) -> None:
-        if not 0 <= int(self.cls) < len(ELEMENT_CLASS_NAMES):
-            raise ValueError(f"ScoredElement.cls must be in [0, {len(ELEMENT_CLASS_NAMES)}), got {self.cls}")
-        pts = self.points
-        if not isinstance(pts, np.ndarray) or pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
-            raise ValueError(f"ScoredElement.points must be an (N>=2, 2) array, got {getattr(pts, 'shape', pts)}")
-        if not np.all(np.isfinite(pts)):
-            raise ValueError("ScoredElement.points contains non-finite coordinates")
-        if not np.isfinite(self.score):
-            raise ValueError(f"ScoredElement.score must be finite, got {self.score}")
 
 
 @dataclass(frozen=True)
@@ -292,8 +274,6 @@ def evaluate_chamfer_ap(
     keep_exact_count: a prediction of exactly num_points points is used as it is, as MapTR
     does; False resamples every prediction (GT is always resampled).
     """
-    from mapping.eval.observed import mask_elements, mask_scored_elements  # noqa: PLC0415 (avoids a cycle)
-
     _check_tokens(predictions, ground_truth, missing)
     tokens = sorted(ground_truth)
     if masks is not None:

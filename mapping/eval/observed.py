@@ -19,7 +19,7 @@ import torch
 
 from mapping.conventions import MIN_SUBSEGMENT_POINTS, NUM_POINTS, POLYGON_CLASSES
 from mapping.data.records import MapElement
-from mapping.eval.chamfer_ap import ScoredElement
+from mapping.eval.elements import ScoredElement
 from mapping.geometry import BevMask, MaskSplit, resample_polyline, split_by_mask
 
 

@@ -31,7 +31,8 @@ from mapping.data.io import (
 from mapping.data.provenance import Provenance, check
 from mapping.data.records import Trip
 from mapping.data.store import WorldStore
-from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest, make_segmenter
+from mapping.semantics.factory import make_segmenter
+from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest
 from mapping.semantics.taxonomy import remap_to_road
 
 SEG_CACHE_VERSION = 1

@@ -1,6 +1,6 @@
 """Segmenters: camera image -> fine (Vistas-v2-like) label image.
 
-Kinds (SegmenterConfig.kind, make_segmenter):
+Kinds (SegmenterConfig.kind, mapping.semantics.factory.make_segmenter):
 - synthetic: the stand-in below, for the synthetic world;
 - mask2former: a Mapillary Vistas v2 Mask2Former through `transformers`
   (mapping.semantics.mask2former; the `m2f` extra);
@@ -215,15 +215,3 @@ class SyntheticSegmenter:
             sel = (blob > 0) & ground
             out[sel] = _BLOB_IDS[rng.integers(len(_BLOB_IDS))]
         return out
-
-
-def make_segmenter(cfg: SegmenterConfig) -> Segmenter:
-    if cfg.kind == "mask2former":
-        from mapping.semantics.mask2former import Mask2FormerSegmenter
-
-        return Mask2FormerSegmenter(cfg)
-    if cfg.kind == "label_dir":
-        from mapping.semantics.label_dir import LabelDirSegmenter
-
-        return LabelDirSegmenter(cfg)
-    return SyntheticSegmenter(cfg)

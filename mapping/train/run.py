@@ -34,7 +34,8 @@ from mapping.labels.segment_cache import segment_trip
 from mapping.labels.store import LabelStore
 from mapping.model.config import ModelConfig
 from mapping.model.model import MapModel
-from mapping.semantics.segmenters import SegmenterConfig, make_segmenter
+from mapping.semantics.factory import make_segmenter
+from mapping.semantics.segmenters import SegmenterConfig
 from mapping.train import ddp
 from mapping.train.assign import AssignConfig
 from mapping.train.config import LABEL_STORE_AUTO, DataConfig, TrainConfig
