@@ -28,7 +28,12 @@ from omegaconf import OmegaConf
 from mapping.configs import to_dataclass
 from mapping.data.io import atomic_write_json, read_depth, read_image
 from mapping.data.store import WorldStore
-from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest, make_segmenter
+from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest
+
+try:
+    from mapping.semantics.factory import make_segmenter
+except ImportError:  # checkouts before the factory module
+    from mapping.semantics.segmenters import make_segmenter
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "segmenter"
 
