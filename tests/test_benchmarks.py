@@ -131,3 +131,28 @@ def test_bench_labels_tiny_world(tmp_path, monkeypatch, capsys):
     assert res["labels_wall_s"] == pytest.approx(sum(r["wall_s"] for r in res["runs"].values()))
     assert "single + multi-trip labels" in capsys.readouterr().out and "ap" in res["runs"]["single"]
     assert not (tmp_path / "bench_labels").exists()  # the label runs' caches are removed
+
+
+def test_bench_segmenter_tiny_world(tmp_path, monkeypatch, capsys):
+    from hydra import compose, initialize_config_dir
+
+    from mapping.configs import register_configs, to_dataclass
+    from mapping.data.simulate import simulate_world
+    from mapping.data.synthetic import WorldConfig
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        world = to_dataclass(compose("config", overrides=["world=tiny"]).world, WorldConfig)
+    store = simulate_world(world, tmp_path, device="cpu", progress=False)
+    bench = _script("bench_segmenter")
+    out = tmp_path / "seg.json"
+    monkeypatch.setattr("sys.argv", ["bench_segmenter.py", "--world", str(store.root), "--presets", "synthetic_clean",
+                                     "synthetic_realistic", "--images", "2", "--repeat", "2", "--out", str(out)])
+    bench.main()
+    res = json.loads(out.read_text())
+    assert list(res["presets"]) == ["synthetic", "synthetic_clean", "synthetic_realistic"] and res["images"] == 2
+    assert res["presets"]["synthetic"]["ratio_to_synthetic"] == 1.0
+    assert all(len(r["ms_rounds"]) == 2 and r["ms_per_image_median"] > 0 for r in res["presets"].values())
+    assert "synthetic_realistic" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no preset"):
+        bench.load_preset("no_such_preset")
