@@ -17,8 +17,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 T = TypeVar("T")
 
-# group name -> "module:ClassName" of its schema. Listed here (not only registered on
-# import) so that composing the root config works before any stage module is imported.
+# group name -> "module:ClassName" of its schema, the one registry of the groups (the stage modules
+# do not register themselves): composing the root config works before any stage module is imported.
 GROUP_SCHEMAS: dict[str, str] = {
     "world": "mapping.data.synthetic.config:WorldConfig",
     "segmenter": "mapping.semantics.segmenters:SegmenterConfig",
@@ -28,7 +28,7 @@ GROUP_SCHEMAS: dict[str, str] = {
     "post": "mapping.labels.post:PostConfig",
     "labels": "mapping.labels.pipeline:LabelsConfig",
     "model": "mapping.model.config:ModelConfig",
-    "assign": "mapping.train.assign:AssignConfig",
+    "assign": "mapping.train.assign.config:AssignConfig",
     "data": "mapping.train.config:DataConfig",
     "train": "mapping.train.config:TrainConfig",
     "recon": "engine.recon.config:ReconConfig",
@@ -36,10 +36,6 @@ GROUP_SCHEMAS: dict[str, str] = {
     "semisup": "mapping.train.semisup:SemisupConfig",
     "report": "mapping.report.config:ReportConfig",
 }
-
-
-def register_group(group: str, target: str) -> None:
-    GROUP_SCHEMAS[group] = target
 
 
 def _schema(target: str) -> type:

@@ -65,3 +65,34 @@ def test_experiments_compose():
     for exp in sorted(p.stem for p in (CONF / "exp").glob("*.yaml")):
         cfg = _compose(f"+exp={exp}")
         assert cfg is not None
+
+
+@pytest.mark.parametrize("group", sorted(GROUP_SCHEMAS))
+def test_schema_named_by_its_own_module(group):
+    # GROUP_SCHEMAS is the one registry: each entry names the module that defines the schema
+    module, name = GROUP_SCHEMAS[group].split(":")
+    assert _schema(GROUP_SCHEMAS[group]).__module__ == module, (group, name)
+
+
+def _leaves(node: dict, prefix: str = ""):
+    for k, v in node.items():
+        if isinstance(v, dict):
+            yield from _leaves(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+@pytest.mark.parametrize("group,option", OPTIONS)
+def test_option_states_only_what_differs_from_its_schema(group, option):
+    # an option built on its schema alone (defaults: [<group>_schema, _self_]) restates no schema default
+    import yaml
+    from omegaconf import OmegaConf
+
+    from mapping.configs import structured
+
+    text = yaml.safe_load((CONF / group / f"{option}.yaml").read_text()) or {}
+    if [d for d in text.pop("defaults", []) if d != "_self_"] != [f"{group}_schema"]:
+        return  # built on another option: restating a schema value may override that option
+    schema = dict(_leaves(OmegaConf.to_container(structured(_schema(GROUP_SCHEMAS[group])))))
+    restated = [k for k, v in _leaves(text) if k in schema and schema[k] == v]
+    assert not restated, f"conf/{group}/{option}.yaml restates the schema's defaults: {restated}"

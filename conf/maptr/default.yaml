@@ -7,5 +7,4 @@ defaults:
 label_store: ???
 out_dir: ???
 min_coverage: 0.3  # tau_m of single-trip mask-aware training (REFERENCE.md); 0.5 for multi-trip / naive
-allow_missing: false  # true: export the labelled train samples when the store lacks some (a warning)
 data_prefix: ${nuscenes.dataroot}

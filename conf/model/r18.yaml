@@ -8,31 +8,3 @@ defaults:
 backbone:
   block: basic
   layers: [2, 2, 2, 2]
-  widths: [64, 128, 256, 512]
-  stem_width: 64
-  weights: null
-  frozen_stages: -1
-  frozen_bn: false
-neck:
-  in_stages: [4]
-  channels: 256
-view:
-  bev_resolution: 0.3
-  splat_downsample: 2
-  depth_bins: [1.0, 35.0, 0.5]
-  z_range: [-2.0, 2.0]
-  channels: 256
-  depth_mid_channels: 256
-  depth_blocks: 3
-  depth_aspp_channels: 96
-  camera_aware: true
-decoder:
-  num_queries: 50
-  num_points: 20
-  layers: 6
-  embed_dims: 256
-  heads: 8
-  ffn_dims: 512
-  sampling_points: 4
-  dropout: 0.1
-  decoupled_attention: true

@@ -10,9 +10,6 @@ backbone:
   layers: [1, 1, 1, 1]
   widths: [16, 32, 64, 128]
   stem_width: 16
-  weights: null
-  frozen_stages: -1
-  frozen_bn: false
 neck:
   in_stages: [2, 3, 4]
   channels: 64
@@ -20,19 +17,12 @@ view:
   bev_resolution: 0.6
   splat_downsample: 1
   depth_bins: [1.0, 35.0, 2.0]
-  z_range: [-2.0, 2.0]
   channels: 64
   depth_mid_channels: 64
   depth_blocks: 1
   depth_aspp_channels: 0
-  camera_aware: true
 decoder:
-  num_queries: 50
-  num_points: 20
   layers: 3
   embed_dims: 64
   heads: 4
   ffn_dims: 128
-  sampling_points: 4
-  dropout: 0.1
-  decoupled_attention: true

@@ -6,6 +6,3 @@ defaults:
   - nuscenes_schema
   - _self_
 dataroot: ${oc.env:NUSCENES_ROOT,${data_root}/nuscenes}
-version: v1.0-trainval
-train_scenes: ""
-val_scenes: ""

@@ -2,5 +2,4 @@
 defaults:
   - segmenter_schema
   - _self_
-kind: synthetic
 strength: 0.0

@@ -7,7 +7,5 @@ defaults:
   - _self_
 kind: mask2former
 model: ???
-device: auto
 half: true  # float16 on CUDA; ignored on CPU
-batch_size: 4
 cache_dir: ${data_root}/cache/segmentation

@@ -13,24 +13,16 @@
 # location (51 keyframes) for 90 s of simulation.
 defaults: [world_schema, _self_]
 
-name: default
-seed: 0
 locations:
   count: 6
-  val_count: 1
   size: [110.0, 110.0]
 roads:
   grid: [1, 1]
 trips:
-  per_location: 3
   duration: 5.0
-  keyframe_hz: 2.0
-  sweeps_per_keyframe: 1
-  times_of_day: [day, night, dusk]
 rig:
   image_width: 256
   image_height: 64
   crop_top_fraction: 0.5555555555555556  # 80 of 144 rows: the principal point sits 1.4 rows above the image
   lidar:
-    beams: 32
     azimuth_steps: 512

@@ -8,7 +8,6 @@
 defaults: [world_schema, _self_]
 
 name: large
-seed: 0
 locations:
   count: 8
   val_count: 2
@@ -24,9 +23,3 @@ trips:
   duration: 20.0
   sweeps_per_keyframe: 5
   times_of_day: [day, night, dusk, day, day, night]
-rig:
-  image_width: 800
-  image_height: 225
-  lidar:
-    beams: 32
-    azimuth_steps: 1024

@@ -3,14 +3,12 @@
 defaults: [world_schema, _self_]
 
 name: tiny
-seed: 0
 locations:
   count: 1
   val_count: 0
   size: [60.0, 60.0]
 roads:
   grid: [1, 1]
-  lanes_per_direction: [1, 2]
   node_jitter: 2.0
   curve_prob: 0.0
 traffic:
@@ -18,7 +16,6 @@ traffic:
 trips:
   per_location: 2
   duration: 0.5
-  sweeps_per_keyframe: 1
   times_of_day: [day, night]
   border_margin: 8.0
 rig:

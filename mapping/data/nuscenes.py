@@ -39,7 +39,6 @@ from pathlib import Path
 import numpy as np
 
 from engine.recon.field import group_trips
-from mapping.configs import register_group
 from mapping.conventions import BEV
 from mapping.data.io import DataError, confined, safe_name
 from mapping.data.nuscenes_format import CAMERAS, LIDAR, pose_matrix, read_scene_list
@@ -89,9 +88,6 @@ class NuScenesConfig:
     @property
     def split_files(self) -> dict[str, str]:
         return {k: v for k, v in (("train", self.train_scenes), ("val", self.val_scenes)) if v}
-
-
-register_group("nuscenes", "mapping.data.nuscenes:NuScenesConfig")
 
 
 def open_nuscenes(dataroot: str | Path, version: str):

@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
-from mapping.configs import register_group
 from mapping.data.provenance import Provenance
 from mapping.data.records import Frame, Location, Sample, Trip
 
@@ -85,9 +84,6 @@ class SourceConfig:
     def __post_init__(self) -> None:
         if self.kind not in SOURCES:
             raise ValueError(f"source.kind: unknown source {self.kind!r}; available: {', '.join(map(repr, SOURCES))}")
-
-
-register_group("source", "mapping.data.source:SourceConfig")
 
 
 def open_source(source: SourceConfig, data_root: str | Path, *, world: WorldConfig | None = None,

@@ -57,7 +57,6 @@ import numpy as np
 import shapely
 from scipy.cluster.hierarchy import DisjointSet
 
-from mapping.configs import register_group
 from mapping.conventions import BEV, CENTERLINE_CLASS, NUM_POINTS, BevGrid, pseudo_label_grid
 from mapping.data.io import DataError, atomic_write_json, config_hash, read_json
 from mapping.data.provenance import check
@@ -104,9 +103,6 @@ class CenterlineConfig:
             raise ValueError(f"centerline.match_heading_deg: must be in (0, 90), got {self.match_heading_deg}")
         if self.instances not in INSTANCES:
             raise ValueError(f"centerline.instances: must be one of {INSTANCES}, got {self.instances!r}")
-
-
-register_group("centerline", "mapping.labels.centerline:CenterlineConfig")
 
 
 @dataclass(frozen=True)

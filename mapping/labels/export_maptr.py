@@ -37,7 +37,6 @@ from typing import Iterable, Sequence
 import numpy as np
 import shapely
 
-from mapping.configs import register_group
 from mapping.conventions import MAP_CLASS_NAMES, BevGrid
 from mapping.data.io import DataError, atomic_write_bytes, write_image
 from mapping.data.nuscenes_export import LIDAR_ROTATION
@@ -85,9 +84,6 @@ class MaptrExportConfig:
 
     def info_name(self, split: str) -> str:
         return f"{self.info_prefix}_map_infos_temporal_{split}.pkl"
-
-
-register_group("maptr", "mapping.labels.export_maptr:MaptrExportConfig")
 
 
 # ----------------------------------------------------------------------------- frames
@@ -359,4 +355,3 @@ def export_gt(out_dir: str | Path, split: str, adapter, scenes: Iterable[str], c
     path = Path(out_dir) / cfg.info_name(split)
     write_info_file(path, maptr_infos(adapter, scenes, cfg, with_gt=True), {"version": adapter.cfg.version})
     return path
-

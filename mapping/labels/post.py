@@ -42,7 +42,6 @@ import numpy as np
 import shapely
 from shapely.geometry.polygon import orient
 
-from mapping.configs import register_group
 from mapping.conventions import (
     BEV,
     NUM_POINTS,
@@ -149,9 +148,6 @@ class PostConfig:
             elif kind == "area":
                 changes[f.name] = v * s * s
         return dataclasses.replace(self, **changes, reference_px_per_m=1.0 / resolution)
-
-
-register_group("post", "mapping.labels.post:PostConfig")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional
 
-from mapping.configs import register_group
 from mapping.conventions import MODEL_BEV_RESOLUTION, NUM_POINTS
 
 
@@ -150,6 +149,3 @@ class ModelConfig:
             f"model.view.channels ({self.view.channels}) must equal model.decoder.embed_dims "
             f"({self.decoder.embed_dims}): the decoder attends to the BEV features directly",
         )
-
-
-register_group("model", "mapping.model.config:ModelConfig")

@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional, Union
 
-from mapping.configs import register_group
 from mapping.conventions import DICE_LOSS_SHAPE
 
 
@@ -215,7 +214,3 @@ class TrainConfig:
         _check(self.data_path in DATA_PATHS, f"train.data_path must be one of {DATA_PATHS}, got {self.data_path!r}")
         _check(self.device_data_gb > 0, f"train.device_data_gb must be > 0, got {self.device_data_gb}")
         _check(self.compile in COMPILE_MODES, f"train.compile must be one of {COMPILE_MODES}, got {self.compile!r}")
-
-
-register_group("data", "mapping.train.config:DataConfig")
-register_group("train", "mapping.train.config:TrainConfig")

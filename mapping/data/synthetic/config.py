@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
-from mapping.configs import register_group
 
 
 def _p(default: Any, lo: float, hi: float, unit: str = "", closed: bool = True, kind: str = "scalar") -> Any:
@@ -326,6 +325,3 @@ def validate(cfg: WorldConfig) -> None:
         raise ValueError(
             f"world.traffic.bus_prob: truck_prob + bus_prob must be <= 1, got {cfg.traffic.truck_prob:g} + {cfg.traffic.bus_prob:g}"
         )
-
-
-register_group("world", "mapping.data.synthetic.config:WorldConfig")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from mapping.configs import register_group
 from mapping.conventions import DICE_COST_SHAPE
 
 SOLVERS = ("auto", "batched", "host")
@@ -88,6 +87,3 @@ class AssignConfig:
             raise ValueError(f"assign.batched_subsets must be in 0..10, got {self.batched_subsets}")
         if self.workers < 0:
             raise ValueError(f"assign.workers must be >= 0, got {self.workers}")
-
-
-register_group("assign", "mapping.train.assign:AssignConfig")
