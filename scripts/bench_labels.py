@@ -101,6 +101,8 @@ def main() -> int:
            "simulate_s": time.perf_counter() - t0, "labels_config": dataclasses.asdict(labels),
            "engine": dataclasses.asdict(recon.engine), "runs": {}}
     res["warm_up_s"] = warm_up(recon, device)
+    print(f"{Path(res['world']).name}: simulated in {res['simulate_s']:.1f} s, kernels loaded in "
+          f"{res['warm_up_s']:.1f} s", flush=True)
     runs = data_root / "bench_labels"
     shutil.rmtree(runs, ignore_errors=True)  # fresh caches: every stage runs
     for mode in ("single", "multi"):
@@ -120,6 +122,8 @@ def main() -> int:
             res["runs"][mode]["ap"] = {s: {"full": a.full["mAP"], "observed": a.observed["mAP"]}
                                        for s, a in ev.ap.items()}
         res["runs"][mode]["views_per_s"] = res["runs"][mode]["steps"] / wall
+        print(f"{mode}-trip labels: {wall:.1f} s ({len(groups)} groups, {res['runs'][mode]['steps']} steps)", flush=True)
+        write_json(args.out, res)  # so far: a run cut short by a time limit still leaves these numbers
     res["labels_wall_s"] = sum(r["wall_s"] for r in res["runs"].values())
     n = args.baseline_groups
     if n:
@@ -133,6 +137,7 @@ def main() -> int:
                            "single_trip_estimate_s": wall / done * total}
         new = res["runs"]["single"]
         res["baseline"]["speedup_single_trip_estimate"] = res["baseline"]["single_trip_estimate_s"] / new["wall_s"]
+        print(f"former path: {wall:.1f} s for {done} of {total} single-trip groups", flush=True)
     if not args.keep:
         shutil.rmtree(runs, ignore_errors=True)
     write_json(args.out, res)
