@@ -21,7 +21,7 @@ from mapping.data.checkpoint import CheckpointError, load_checkpoint
 from mapping.data.io import DataError
 from mapping.train.assign import AssignConfig
 from mapping.train.config import AugmentConfig, DataConfig, TrainConfig
-from mapping.train.costs import CostConfig
+from mapping.train.assign import CostConfig
 from mapping.train.run import build_trainer
 from tests._train_fixtures import write_tiny_world
 from tests.test_train_loop import tiny_model  # noqa: F401 (a fixture)

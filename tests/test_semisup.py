@@ -18,9 +18,8 @@ from omegaconf.errors import ConfigKeyError
 from mapping.configs import register_configs, to_dataclass
 from mapping.model.config import ModelConfig
 from mapping.model.model import MapModel
-from mapping.train.assign import AssignConfig
+from mapping.train.assign import AssignConfig, CostConfig
 from mapping.train.config import AugmentConfig, DataConfig, TrainConfig
-from mapping.train.costs import CostConfig
 from mapping.train.run import build_trainer
 from mapping.train.semisup import (
     SemisupConfig,

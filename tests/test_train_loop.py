@@ -13,9 +13,8 @@ from hydra import compose, initialize_config_dir
 
 from mapping.configs import register_configs, to_dataclass
 from mapping.model.config import ModelConfig
-from mapping.train.assign import AssignConfig
+from mapping.train.assign import AssignConfig, CostConfig
 from mapping.train.config import AugmentConfig, DataConfig, LossConfig, TrainConfig
-from mapping.train.costs import CostConfig
 from mapping.train.dataset import collate
 from mapping.train.run import build_trainer
 from mapping.train.trainer import build_optimizer, lr_factor
@@ -166,3 +165,21 @@ def test_progress_bars_on_a_terminal_only(world, tiny_model, monkeypatch):
     text = terminal.getvalue()
     assert "train bar" in text and "3/3" in text and "loss=" in text and "<" in text  # "<" precedes the ETA
     assert "eval:" in text and "batch" in text
+
+
+def test_graphed_model_equals_eager(device, world, tiny_model):
+    # CUDA only (the CPU has no graphs): the replayed forward gives the eager outputs, a partial batch runs eagerly
+    if not device.startswith("cuda"):
+        pytest.skip("CUDA graphs need a CUDA device")
+    from mapping.train.accelerate import GraphedModel
+
+    trainer = _trainer(world, tiny_model, batch_size=2)
+    trainer.model.to(device)
+    batch = next(iter(trainer.loader)).to(device)
+    graphed = GraphedModel(trainer.model, 2, amp=False)
+    args = (batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
+    out, ref = graphed(*args), trainer.model(*args)
+    assert graphed.failed is None, graphed.failed
+    torch.testing.assert_close(out.points, ref.points, atol=1e-4, rtol=1e-4)
+    one = graphed(*(a[:1] for a in args))  # another shape: eager
+    assert one.points.shape[1] == 1

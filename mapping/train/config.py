@@ -35,6 +35,8 @@ DIRECTION_MODES = ("target", "self")  # MapTR's cosine to the target's edges / M
 # post configs, single- or multi-trip by recon.multi_trip (mapping.train.run.pseudo_label_store)
 LABEL_STORE_AUTO = "auto"
 RESUME_FORCE = "force"  # train.resume value: resume even under a changed config
+DATA_PATHS = ("auto", "loader", "device")
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune-no-cudagraphs")  # train.compile
 
 
 @dataclass(frozen=True)
@@ -183,6 +185,13 @@ class TrainConfig:
     # validation samples drawn (predictions over GT and the observed mask) to TensorBoard at each evaluation
     eval_figures: int = 3
     progress: bool = True  # progress bars with ETA on an interactive terminal (never in logs / pipes)
+    # where batches come from (mapping.train.device_data): loader (DataLoader workers decode and augment on
+    # the host), device (the training set kept on the device, augmented there), auto: device on CUDA when the
+    # set fits in device_data_gb and its augmentation allows it, else loader
+    data_path: str = "auto"
+    device_data_gb: float = 8.0
+    cuda_graphs: bool = False  # the model's forward + backward replayed from CUDA graphs (mapping.train.accelerate)
+    compile: str = "off"  # torch.compile mode of the model: off | default | reduce-overhead | max-autotune-no-cudagraphs
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -203,6 +212,9 @@ class TrainConfig:
         ok = isinstance(resume, bool) or resume == RESUME_FORCE
         _check(ok, f"train.resume must be true, false or {RESUME_FORCE!r}, got {self.resume!r}")
         object.__setattr__(self, "resume", resume)
+        _check(self.data_path in DATA_PATHS, f"train.data_path must be one of {DATA_PATHS}, got {self.data_path!r}")
+        _check(self.device_data_gb > 0, f"train.device_data_gb must be > 0, got {self.device_data_gb}")
+        _check(self.compile in COMPILE_MODES, f"train.compile must be one of {COMPILE_MODES}, got {self.compile!r}")
 
 
 register_group("data", "mapping.train.config:DataConfig")
