@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from engine.kernels.launch import Launcher, desc_nd, exec_of
+from engine.kernels.launch import exec_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -235,9 +235,6 @@ class LsapResult:
     feasible: torch.Tensor  # (I,) bool
 
 
-_LAUNCH_LSAP, _LAUNCH_DUALS = Launcher(lsap_kernel), Launcher(lsap_duals_kernel)  # engine.kernels.launch's idiom
-
-
 def _check(cost, table, transposed, row_on, col_on) -> tuple[int, int]:
     if not isinstance(cost, torch.Tensor) or cost.ndim != 3:
         raise ValueError(f"cost must be a (T, R, C) tensor, got {tuple(getattr(cost, 'shape', ()))}")
@@ -282,7 +279,9 @@ def solve_lsap(
     args = [cost.contiguous(), table.to(torch.int32).contiguous(), transposed.to(torch.int32).contiguous(),
             row_on.to(torch.uint8).contiguous(), col_on.to(torch.uint8).contiguous(), out.u, out.v, *scratch,
             out.col4row, out.row4col, out.total, status]  # fmt: skip
-    _LAUNCH_LSAP(count, [desc_nd(a) for a in args], *exec_of(cost))
+    device, stream = exec_of(cost)  # torch's current stream
+    wp.launch(lsap_kernel, dim=count, inputs=[wp.from_torch(a, return_ctype=True) for a in args], device=device,
+              stream=stream)  # fmt: skip
     out.feasible.copy_(status == FEASIBLE)
     return out
 
@@ -307,7 +306,9 @@ def tight_duals(
         args = [cost.contiguous(), table.to(torch.int32).contiguous(), transposed.to(torch.int32).contiguous(),
                 row_on.to(torch.uint8).contiguous(), col_on.to(torch.uint8).contiguous(), solution.col4row,
                 solution.row4col, solution.u, solution.v, *out]  # fmt: skip
-        _LAUNCH_DUALS(count, [desc_nd(a) for a in args], *exec_of(cost))
+        device, stream = exec_of(cost)  # torch's current stream
+        wp.launch(lsap_duals_kernel, dim=count, inputs=[wp.from_torch(a, return_ctype=True) for a in args],
+                  device=device, stream=stream)  # fmt: skip
     return out[3], out[4]
 
 
