@@ -192,8 +192,8 @@ def test_ranks_share_label_generation_and_wait_for_each_other(tiny, monkeypatch)
     import mapping.labels.pipeline as pipeline
 
     calls = []
-    real = pipeline._label_group
-    monkeypatch.setattr(pipeline, "_label_group", lambda *a: (calls.append(a[2].name), real(*a))[1])
+    real = pipeline._post_job  # once per group this process labels (its reconstruction's result -> labels)
+    monkeypatch.setattr(pipeline, "_post_job", lambda *a: (calls.append(a[1].group), real(*a))[1])
     data = DataConfig(targets="pseudo", label_store="auto")
     other: list = []
 
