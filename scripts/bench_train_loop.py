@@ -54,6 +54,7 @@ from hydra import compose, initialize_config_dir
 
 from mapping.configs import register_configs, to_dataclass
 from mapping.conventions import POLYGON_CLASSES, pseudo_label_grid
+from mapping.data.io import atomic_write_bytes
 from mapping.data.records import MapElement, VectorMap
 from mapping.data.source import SourceConfig, open_source
 from mapping.data.store import WorldStore
@@ -350,6 +351,14 @@ def main() -> None:
                 print(f"check {k}:", checks[k], flush=True)
             del plain_dev, masked
         del plain
+
+    def save(loops: dict[str, Loop], final: bool) -> None:  # after every round: a run cut short keeps what it timed
+        if args.out:
+            partial = {} if final else {k: {**v.result(), "partial": True} for k, v in loops.items() if v.turns}
+            doc = {**record, "loops": {**record["loops"], **partial}}
+            atomic_write_bytes(args.out, json.dumps(doc, indent=1, default=str).encode())
+
+    save({}, final=False)
     loops: dict[str, Loop] = {}
     for spec in specs:
         try:
@@ -374,12 +383,12 @@ def main() -> None:
                 traceback.print_exc()
                 loops.pop(name_)
         done += n
+        save(loops, final=False)
     for name_, loop in loops.items():
         record["loops"][name_] = loop.result()
     ordered = {s.name: record["loops"][s.name] for s in specs if s.name in record["loops"]}
     record["loops"] = ordered
-    if args.out:
-        args.out.write_text(json.dumps(record, indent=1, default=str))
+    save({}, final=True)
     print(f"\nreal training loop, {args.steps} timed steps per configuration (after {args.warmup}), device {name}")
     for k, v in record["checks"].items():
         print(f"check {k}: {'ok' if v.get('ok', True) else 'FAILED'} {json.dumps(v, default=str)[:160]}")

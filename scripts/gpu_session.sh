@@ -45,6 +45,9 @@ case $phase in
     # graph). DEVICE=cpu SMALL=1 runs the same phase with tiny sizes (its test on a CPU). One table is printed last.
     [ -f .gpu_extras/setup.sh ] && source .gpu_extras/setup.sh
     dev=${DEVICE:-cuda}
+    # each piece's own cap, and never past TOTAL_S for the phase (one device call: 540 s, less the bundle's unpacking)
+    cap() { local left=$(( ${TOTAL_S:-500} - SECONDS + phase_t0 - 5 )); [ "$left" -lt "$1" ] && echo $(( left > 1 ? left : 1 )) || echo "$1"; }
+    phase_t0=$SECONDS
     export PMT_DATA_ROOT=${DATA:-/tmp/d}
     if [ "${SMALL:-0}" = 1 ]; then  # a CPU: every piece runs, the tiny model stands in for R50 (its CPU step takes minutes)
       world=(world=tiny); b=(2 2 2 2); r50=tiny; step=(--height 64 --width 128 --cameras 2 --warmup 1 --iters 2)
@@ -55,21 +58,21 @@ case $phase in
       fps=(--preset r50 --warmup 5 --iters 20)
       steps=(--warmup 3 --steps 15 --chunk 5 --check-problems 200)
     fi
-    run simulate timeout ${SIM_S:-150} python scripts/simulate.py device=$dev "${world[@]}"
+    run simulate timeout $(cap ${SIM_S:-120}) python scripts/simulate.py device=$dev "${world[@]}"
     wdir=$(ls -td "$PMT_DATA_ROOT"/worlds/*/ | head -n 1)
     wname=$(basename "$wdir")
     cfgs=(tiny:plain:${b[1]}:loader:eager tiny:plain:${b[1]}:device:eager tiny:plain:${b[2]}:device:eager
           tiny:plain:${b[1]}:device:graphs tiny:plain:${b[2]}:device:graphs
           tiny:plain:${b[0]}:device:eager tiny:mask_aware:${b[0]}:device:eager tiny:mask_aware:${b[2]}:device:eager
           $r50:plain:${b[3]}:device:eager $r50:mask_aware:${b[3]}:device:eager)
-    run loop timeout ${LOOP_S:-270} python scripts/bench_train_loop.py --device $dev --world-dir "$wdir" --check "${steps[@]}" \
+    run loop timeout $(cap ${LOOP_S:-240}) python scripts/bench_train_loop.py --device $dev --world-dir "$wdir" --check "${steps[@]}" \
         --out "$OUT/train_loop.json" --configs "${cfgs[@]}"
-    run r50_step timeout ${R50_S:-120} python scripts/bench_train.py --preset $r50 --device $dev --batch 2 --amp \
+    run r50_step timeout $(cap ${R50_S:-90}) python scripts/bench_train.py --preset $r50 --device $dev --batch 2 --amp \
         --modes plain mask_aware "${step[@]}" --out "$OUT/bench_train_r50.json"
-    run r50_fps timeout ${FPS_S:-100} python scripts/bench_model.py "${fps[@]}" --device $dev --cuda-graph \
+    run r50_fps timeout $(cap ${FPS_S:-60}) python scripts/bench_model.py "${fps[@]}" --device $dev --cuda-graph \
         --out "$OUT/bench_model_r50.json"
     # last: torch.compile's first compile can take minutes (capped)
-    [ "${COMPILE:-1}" = 1 ] && run loop_compile timeout ${COMPILE_S:-150} python scripts/bench_train_loop.py --device $dev \
+    [ "${COMPILE:-1}" = 1 ] && run loop_compile timeout $(cap ${COMPILE_S:-150}) python scripts/bench_train_loop.py --device $dev \
         --world-dir "$wdir" "${steps[@]}" --out "$OUT/train_loop_compile.json" \
         --configs tiny:plain:${b[2]}:device:eager tiny:plain:${b[2]}:device:compile
     python - "$OUT" <<'PY'
@@ -89,7 +92,8 @@ for k, v in rows.items():
     if "error" in v:
         print(f"| {k} | - | - | {v['error'][:70]} |")
     else:
-        note = " ".join(x for x in (f"left to host {v['left_to_host']}" if v.get("left_to_host") else "",
+        note = " ".join(x for x in ("partial (cut by its cap)" if v.get("partial") else "",
+                                   f"left to host {v['left_to_host']}" if v.get("left_to_host") else "",
                                    f"graphs {v['graphs'][:40]}" if v.get("graphs") else "") if x)
         print(f"| {k} | {v['samples_per_s']:.0f} | {1e3 * b / v['samples_per_s']:.1f} | {note} |")
 def ratio(a, b):
