@@ -23,9 +23,9 @@ the mask-aware assignment meets them; written once under <data root>/bench_label
 
 --check runs correctness checks first (meant for CUDA, where the tests do not run): the
 batched assignment equals CP-SAT's optimum on random problems on the device; the device data
-path equals the loader path; a plain step makes no host synchronisation
-(torch.cuda.set_sync_debug_mode("error")); the synchronisations of a mask-aware step are
-counted; CUDA graphs give the eager forward's outputs. A table is printed last; --out writes JSON.
+path equals the loader path; a plain step makes no host synchronisation (counted with
+torch.cuda.set_sync_debug_mode("warn"): ok only at 0); the synchronisations of a mask-aware
+step are counted; CUDA graphs give the eager forward's outputs. A table is printed last; --out writes JSON.
 
     python scripts/bench_train_loop.py --device cuda --check --out loop.json \\
         --configs tiny:plain:32:loader:eager tiny:plain:32:device:eager tiny:plain:64:device:graphs
@@ -237,7 +237,7 @@ def check_data_path(t, steps: int = 3) -> dict:
     return {"max_image_diff": worst, "targets_equal": bool(names_ok), "ok": bool(names_ok) and worst <= 1.0 / 255 + 1e-6}
 
 
-def check_syncs(trainer, steps: int) -> dict:
+def check_syncs(trainer, steps: int, expect_none: bool) -> dict:
     """Host synchronisations in `steps` training steps (CUDA only): counted with the sync debug mode's warnings."""
     loop = Loop(Spec("tiny", "plain", 1, "device", "eager"), trainer)
     loop.run(2, record=False)  # warm-up outside the count (first launches, cuDNN autotuning)
@@ -250,7 +250,8 @@ def check_syncs(trainer, steps: int) -> dict:
         finally:
             torch.cuda.set_sync_debug_mode("default")
     syncs = [str(w.message).splitlines()[0] for w in caught if "synchroniz" in str(w.message).lower()]
-    return {"steps": steps, "syncs": len(syncs), "per_step": len(syncs) / steps, "first": syncs[:3]}
+    out = {"steps": steps, "syncs": len(syncs), "per_step": len(syncs) / steps, "first": syncs[:3]}
+    return {**out, "ok": not syncs} if expect_none else out
 
 
 def check_graphs(trainer) -> dict:
@@ -343,9 +344,9 @@ def main() -> None:
         print("check data path:", checks["device_data_vs_loader"], flush=True)
         if device.type == "cuda":
             plain_dev = build(Spec("tiny", "plain", 8, "device", "eager"), args, store, labels_root)
-            checks["syncs_plain"] = check_syncs(plain_dev, 4)
+            checks["syncs_plain"] = check_syncs(plain_dev, 4, expect_none=True)
             masked = build(Spec("tiny", "mask_aware", 8, "device", "eager"), args, store, labels_root)
-            checks["syncs_mask_aware"] = check_syncs(masked, 4)
+            checks["syncs_mask_aware"] = check_syncs(masked, 4, expect_none=False)
             checks["graphs_forward"] = check_graphs(plain_dev)
             for k in ("syncs_plain", "syncs_mask_aware", "graphs_forward"):
                 print(f"check {k}:", checks[k], flush=True)
