@@ -34,6 +34,8 @@ RECIPE_GROUPS = ("data", "train", "assign", "semisup", "exp", "hydra")  # not fo
 NEUTRAL_KEYS = (
     "train.log_every", "train.eval_every", "train.checkpoint_every", "train.resume", "train.eval_batch_size",
     "train.eval_figures", "train.progress", "data.num_workers", "threads", "resolved.",
+    # how batches reach the model and how it is run, not what it learns (mapping.train.device_data, accelerate)
+    "train.data_path", "train.device_data_gb", "train.cuda_graphs", "train.compile",
 )  # fmt: skip
 # ... and keys that may change when a run is resumed in its folder (train.resume): where the data root and the run
 # folder are (their content is checked by provenance and the folder itself), and the max_steps stop
