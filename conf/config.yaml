@@ -16,6 +16,7 @@ defaults:
 data_root: ${oc.env:PMT_DATA_ROOT,data}  # relative to the working directory
 seed: 0
 device: auto  # auto: cuda when present, else cpu
+threads: 1  # torch's intra-op CPU threads (1: warp's CPU kernels are serial and the machine is often shared)
 
 hydra:
   job:

@@ -19,7 +19,7 @@ coverage and stage times per keyframe and group, and wall_s, this process's elap
 
 Timings are those recorded when each stage ran (a cached stage keeps its first run's
 seconds; segment_s is ~0 for a group whose trips an earlier run had segmented); wall
-clock, except the post_cpu_* process CPU times. `+threads=N` sets torch's CPU threads
+clock, except the post_cpu_* process CPU times. `threads=N` sets torch's CPU threads
 (default 1, as scripts/reconstruct.py). A shard that leaves the store unfinished
 writes no label_eval.json.
 """
@@ -65,7 +65,7 @@ def generate(cfg: DictConfig, out_dir: str | Path | None = None, overrides=()) -
     if device == "cpu":  # warp's CPU kernels are serial; on a shared machine torch's own threads only contend
         import torch  # noqa: PLC0415
 
-        torch.set_num_threads(int(cfg.get("threads", 1)))
+        torch.set_num_threads(int(cfg.threads))
     store = open_source(source_config(cfg), cfg.data_root, world=to_dataclass(cfg.world, WorldConfig),
                         nuscenes=to_dataclass(cfg.nuscenes, NuScenesConfig) if "nuscenes" in cfg else None, device=device)
     post = to_dataclass(cfg.post, PostConfig) if "post" in cfg else PostConfig()

@@ -9,7 +9,7 @@ Finished groups are reused; an interrupted group resumes from its checkpoint. On
 synthetic world the renders are scored against the known truth and the summary is
 written to <recon folder>/summary-<single|multi>.json with one figure per group.
 `+true_poses=true` (synthetic worlds) reconstructs with the true poses instead of the
-recorded ones, to measure what multi-trip misalignment costs. `+threads=N` sets torch's CPU threads (default 1: warp's CPU kernels are serial and the
+recorded ones, to measure what multi-trip misalignment costs. `threads=N` sets torch's CPU threads (default 1: warp's CPU kernels are serial and the
 development machine is shared, where torch's own threads only contend).
 """
 
@@ -50,7 +50,7 @@ def main(cfg: DictConfig) -> None:
                       to_dataclass(cfg.recon, ReconConfig))
     device = resolve_device(cfg.device)
     if device == "cpu":
-        torch.set_num_threads(int(cfg.get("threads", 1)))
+        torch.set_num_threads(int(cfg.threads))
     # +world_dir=PATH: an existing world folder (pinned, or made by another adapter) instead of simulating one
     if cfg.get("world_dir"):
         store = WorldStore.open(cfg.world_dir)

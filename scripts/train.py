@@ -24,7 +24,7 @@ The experiments leave the reconstruction preset to the `recon` group: its defaul
 reference's GPU setting (5 cm surfels); on a CPU pass recon=cpu (10 cm, ~4x fewer surfels),
 or label generation takes hours.
 
-On a CPU, `+threads=N` sets torch's intra-op threads (default 1, as scripts/reconstruct.py):
+On a CPU, `threads=N` sets torch's intra-op threads (default 1, as scripts/reconstruct.py):
 on a shared machine a second thread waits at every op for a core another job holds, which
 made the tiny model's step ~15x slower (12 s instead of 0.75 s) on the 2-core dev machine.
 """
@@ -103,7 +103,7 @@ def main(cfg: DictConfig) -> float:
         cfg.train.init_from = pretrained_checkpoint(cfg)
     cpu = str(cfg.device) == "cpu" or (str(cfg.device) == "auto" and not torch.cuda.is_available())
     if cpu:
-        torch.set_num_threads(int(cfg.get("threads", 1)))
+        torch.set_num_threads(int(cfg.threads))
     source = to_dataclass(cfg.source, SourceConfig) if "source" in cfg else SourceConfig()
     store = open_source(source, cfg.data_root, world=to_dataclass(cfg.world, WorldConfig),
                         nuscenes=to_dataclass(cfg.nuscenes, NuScenesConfig) if "nuscenes" in cfg else None,
