@@ -37,71 +37,21 @@ clock, except the post_cpu_* process CPU times. `+threads=N` sets torch's CPU th
 writes no label_eval.json.
 """
 
-from pathlib import Path
-
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
 
-from engine.recon.config import ReconConfig
-from mapping.configs import register_configs, to_dataclass
-from mapping.data.nuscenes import NuScenesConfig
-from mapping.data.source import SourceConfig
-from mapping.data.synthetic.config import WorldConfig
-from mapping.labels.pipeline import LabelsConfig
-from mapping.labels.post import PostConfig
-from mapping.semantics.segmenters import SegmenterConfig
+from mapping.configs import register_configs
+from mapping.labels.api import LABEL_EVAL_FILE, make_labels  # noqa: F401 (LABEL_EVAL_FILE: the file it writes)
+from mapping.run_config import RunConfig
 
 register_configs()
-LABEL_EVAL_FILE = "label_eval.json"
-
-
-def source_config(cfg: DictConfig) -> SourceConfig:
-    """The `source` group (synthetic when a config composed without it)."""
-    return to_dataclass(cfg.source, SourceConfig) if "source" in cfg else SourceConfig()
-
-
-def generate(cfg: DictConfig, out_dir: str | Path | None = None, overrides=()) -> dict | None:
-    """Build (or reuse) the store of cfg and score it; write label_eval.json into out_dir.
-
-    Returns the report, or None for a shard that leaves the store unfinished.
-    """
-    from mapping.data.io import atomic_write_json  # noqa: PLC0415 (heavy imports)
-    from mapping.data.simulate import resolve_device  # noqa: PLC0415
-    from mapping.data.source import open_source  # noqa: PLC0415
-    from mapping.labels.pipeline import label_eval, make_pseudolabels  # noqa: PLC0415
-
-    OmegaConf.resolve(cfg)
-    device = resolve_device(str(cfg.device))
-    if device == "cpu":  # warp's CPU kernels are serial; on a shared machine torch's own threads only contend
-        import torch  # noqa: PLC0415
-
-        torch.set_num_threads(int(cfg.get("threads", 1)))
-    store = open_source(source_config(cfg), cfg.data_root, world=to_dataclass(cfg.world, WorldConfig),
-                        nuscenes=to_dataclass(cfg.nuscenes, NuScenesConfig) if "nuscenes" in cfg else None, device=device)
-    post = to_dataclass(cfg.post, PostConfig) if "post" in cfg else PostConfig()
-    labels = make_pseudolabels(
-        store, to_dataclass(cfg.recon, ReconConfig), to_dataclass(cfg.segmenter, SegmenterConfig), post,
-        cfg.data_root, to_dataclass(cfg.labels, LabelsConfig), device=device,
-    )
-    if labels is None:
-        print("shard done; other shards are still running")
-        return None
-    report = label_eval(labels, store, overrides)
-    cov = report["ap"]["all"]["coverage"]
-    print(f"label store {labels.root}: {cov['n']} keyframes, mean coverage {cov['mean']:.3f}")
-    print(report["markdown"])
-    if out_dir is not None:
-        atomic_write_json(Path(out_dir) / LABEL_EVAL_FILE, report)
-        print(f"wrote {Path(out_dir) / LABEL_EVAL_FILE}")
-    return report
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig  # noqa: PLC0415
-
     hc = HydraConfig.get()
-    generate(cfg, hc.runtime.output_dir, list(hc.overrides.task))
+    make_labels(RunConfig.from_hydra(cfg, hc.runtime.choices), hc.runtime.output_dir, list(hc.overrides.task))
 
 
 if __name__ == "__main__":

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
@@ -19,7 +18,9 @@ from engine.recon.config import ReconConfig
 from mapping.configs import register_configs, to_dataclass
 from mapping.data.simulate import simulate_world
 from mapping.data.synthetic import WorldConfig
+from mapping.labels.api import LABEL_EVAL_FILE, make_labels
 from mapping.labels.post import PostConfig
+from mapping.run_config import RunConfig
 from mapping.semantics.segmenters import SegmenterConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -133,19 +134,11 @@ def test_label_store_key_covers_render_groups_and_post(world):
     assert len({base, *others}) == 5
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("make_pseudolabels", ROOT / "scripts" / "make_pseudolabels.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_generate_writes_label_eval(world, tmp_path, monkeypatch):
     store, root, rc, seg = world
-    script = _script()
     out = tmp_path / "run"
-    report = script.generate(_compose(root), out, ["recon=tiny"])
-    written = json.loads((out / script.LABEL_EVAL_FILE).read_text())
+    report = make_labels(RunConfig.from_hydra(_compose(root)), out, ["recon=tiny"])
+    written = json.loads((out / LABEL_EVAL_FILE).read_text())
     assert written == json.loads(json.dumps(report))
     labels = pipeline.LabelStore.open(written["store"])
     assert written["mode"] == "single_trip" and written["overrides"] == ["recon=tiny"]
@@ -169,9 +162,9 @@ def test_generate_writes_label_eval(world, tmp_path, monkeypatch):
     # a post-processing change re-runs the post-processing only: no optimisation, no render
     _no_optimise(monkeypatch)
     monkeypatch.setattr(stage, "render_bev", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rendered")))
-    wide = script.generate(_compose(root, ["post.lane_dilate_px=25"]), tmp_path / "run2")
+    wide = make_labels(RunConfig.from_hydra(_compose(root, ["post.lane_dilate_px=25"])), tmp_path / "run2")
     assert wide["store"] != written["store"] and set(wide["keyframes"]) == set(written["keyframes"])
-    assert (tmp_path / "run2" / script.LABEL_EVAL_FILE).is_file()
+    assert (tmp_path / "run2" / LABEL_EVAL_FILE).is_file()
 
     # the results' figures and tables read these files
     token = sorted(written["keyframes"])[0]

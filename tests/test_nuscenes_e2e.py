@@ -22,10 +22,12 @@ from engine.recon.config import ReconConfig  # noqa: E402
 from mapping.configs import register_configs, to_dataclass  # noqa: E402
 from mapping.data.nuscenes import NuScenesConfig  # noqa: E402
 from mapping.data.nuscenes_store import NuScenesStore  # noqa: E402
+from mapping.labels.api import make_labels  # noqa: E402
 from mapping.labels.export_maptr import read_info_file  # noqa: E402
 from mapping.labels.pipeline import make_pseudolabels  # noqa: E402
 from mapping.labels.post import PostConfig  # noqa: E402
 from mapping.labels.store import LabelStore  # noqa: E402
+from mapping.run_config import RunConfig  # noqa: E402
 from mapping.semantics.segmenters import SegmenterConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,9 +66,10 @@ def _compose(*overrides: str):
 
 @pytest.fixture(scope="module")
 def labelled(ex, tmp_path_factory):
-    """scripts/make_pseudolabels.py's generate() with source=nuscenes: (report, data_root, hydra out dir)."""
+    """mapping.labels.api.make_labels (what scripts/make_pseudolabels.py calls) with source=nuscenes:
+    (report, data_root, hydra out dir)."""
     data_root, out = tmp_path_factory.mktemp("data"), tmp_path_factory.mktemp("run")
-    report = _script("make_pseudolabels").generate(_compose(*_overrides(ex, data_root)), out)
+    report = make_labels(RunConfig.from_hydra(_compose(*_overrides(ex, data_root))), out)
     return report, data_root, out
 
 

@@ -16,6 +16,7 @@ from mapping.train.config import AugmentConfig, DataConfig, LossConfig, TrainCon
 from mapping.train.costs import CostConfig
 from mapping.train.dataset import collate
 from mapping.train.run import build_trainer
+from mapping.train.run_report import RunReport
 from mapping.train.trainer import build_optimizer, lr_factor
 from tests._train_fixtures import write_tiny_world
 from tests.test_model import CONF
@@ -93,7 +94,7 @@ def test_resume_reproduces_the_uninterrupted_run(world, tiny_model, tmp_path):
     for k in a:
         assert torch.equal(a[k], b[k]), k
     torch.testing.assert_close(run.optimizer.param_groups[0]["lr"], straight.optimizer.param_groups[0]["lr"])
-    assert [h["step"] for h in run.state.history] == [2, 4]
+    assert [h.step for h in run.state.history] == [2, 4]
 
 
 def test_extend_by_steps_of_adds_the_checkpoints_steps_as_whole_epochs(world, tiny_model, tmp_path):
@@ -120,12 +121,17 @@ def test_fit_evaluates_logs_and_reports(world, tiny_model, tmp_path):
     loss = LossConfig(dir_mode="self", dir_weight=0.002)
     trainer = _trainer(world, tiny_model, epochs=2, eval_every=1, log_dir=str(tmp_path / "run"), loss=loss)
     report = trainer.fit()
-    assert [e["epoch"] for e in report.evals] == [1, 2]
+    assert [e.epoch for e in report.evals] == [1, 2]
     assert report.val_samples == 2 and report.train_samples == 4
-    full = report.evals[-1]["results"][0]
-    assert full["mode"] == "full" and full["num_samples"] == 2 and 0.0 <= full["mAP"] <= 1.0
+    full = report.evals[-1].result("full")
+    assert full.mode == "full" and full.num_samples == 2 and 0.0 <= full.mean_ap <= 1.0
     saved = json.loads((tmp_path / "run" / "report.json").read_text())
     assert saved["steps"] == 4 and "dir" in saved["losses"] and saved["evals"][0]["markdown"].startswith("| mode")
+    assert saved["evals"][0]["results"][0]["mode"] == "full" and "boundary" in saved["evals"][0]["lengths"]["classes"]
+    back = RunReport.from_json(saved)  # report.json is the record's JSON, read back to an equal record
+    assert back.to_json() == json.loads(json.dumps(report.to_json()))
+    lengths = back.evals[-1].lengths
+    assert lengths.num_samples == 2 and lengths.of("boundary").gt_m > 0 and lengths.of("boundary").predicted_m >= 0
     assert "Validation AP" in (tmp_path / "run" / "report.md").read_text()
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["epoch_1.pt", "epoch_2.pt", "last.pt"]
     assert any((tmp_path / "run" / "tb").iterdir())

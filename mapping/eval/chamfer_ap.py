@@ -122,6 +122,25 @@ class ChamferApResult:
             },
         }
 
+    @staticmethod
+    def from_dict(d: Mapping, where: str = "ChamferApResult") -> "ChamferApResult":
+        """Inverse of to_dict (a run report's evaluation read back); ValueError naming `where` and the field."""
+        try:
+            names = tuple(d["AP"])
+            thresholds = tuple(float(t) for t in d["thresholds_m"])
+            keys = [f"{t:.1f}" for t in thresholds]
+            ap = np.array([[float(d["AP"][n][k]) for n in names] for k in keys], dtype=np.float64).reshape(len(keys),
+                                                                                                        len(names))
+            proto = d.get("protocol", {})
+            return ChamferApResult(
+                str(d["mode"]), names, thresholds, ap, tuple(int(d["num_gt"][n]) for n in names),
+                tuple(int(d["num_pred"][n]) for n in names), int(d["num_samples"]),
+                int(proto.get("num_points", EVAL_RESAMPLE_POINTS)), bool(proto.get("buffer_filter", True)),
+                bool(proto.get("mask_predictions", False)), bool(proto.get("reclose_cut_polygons", True)),
+            )  # fmt: skip
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ValueError(f"{where}: not a Chamfer AP result (missing or malformed field {e!r})") from e
+
 
 # ----------------------------------------------------------------------------- building blocks
 

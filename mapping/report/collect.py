@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mapping.data.io import DataError, read_json
+from mapping.eval.lengths import LengthStats
+from mapping.train.run_report import RunReport
 
 CLASSES = ("ped_crossing", "divider", "boundary")  # the paper's column order: ped., div., bdry.
 
@@ -49,6 +51,9 @@ class TrainResult:
     seconds: float
     config: dict
     step_seconds: float = float("nan")  # median optimiser step (the trainer's step_seconds_median)
+    lengths: LengthStats | None = None  # per-class length diagnostics of the last validation
+    seed: int | None = None  # the run's seed (config), None when the config does not say
+    device: str = ""  # the trainer's device ("cuda:0", "cpu")
 
 
 @dataclass(frozen=True)
@@ -71,20 +76,28 @@ class LabelResult:
         return split if split in self.full else "all"
 
 
+def _scores(result) -> ApScores:
+    return ApScores(dict(zip(result.class_names, map(float, result.class_ap))), float(result.mean_ap),
+                    int(result.num_samples))  # fmt: skip
+
+
 def read_train_result(folder: str | Path) -> TrainResult:
     path = Path(folder) / "report.json"
-    rep = read_json(path)
-    evals = rep.get("evals") or []
-    if not evals:
+    d = read_json(path)
+    if isinstance(d, dict) and not d.get("evals"):
         raise DataError(f"{path}: the run has no validation result (no val split?)")
-    by_mode = {r["mode"]: r for r in evals[-1]["results"]}
-    if "full" not in by_mode:
+    rep = RunReport.from_json(d, str(path))
+    last = rep.last_eval
+    if last is None:
+        raise DataError(f"{path}: the run has no validation result (no val split?)")
+    full, observed = last.result("full"), last.result("observed")
+    if full is None:
         raise DataError(f"{path}: the last validation has no full-range result")
-    observed = ApScores.from_dict(by_mode["observed"], str(path)) if "observed" in by_mode else None
+    seed = rep.config.get("seed")
     return TrainResult(
-        Path(folder), ApScores.from_dict(by_mode["full"], str(path)), observed, int(rep["train_samples"]),
-        int(rep["val_samples"]), int(rep["epochs"]), int(rep["steps"]), float(rep["seconds"]), rep.get("config") or {},
-        float(rep.get("step_seconds_median", "nan")),
+        Path(folder), _scores(full), _scores(observed) if observed is not None else None, rep.train_samples,
+        rep.val_samples, rep.epochs, rep.steps, rep.seconds, rep.config, rep.step_seconds_median, last.lengths,
+        int(seed) if isinstance(seed, int) else None, rep.device,
     )  # fmt: skip
 
 

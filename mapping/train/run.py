@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from mapping.data.io import DataError
+from mapping.data.records import VectorMap
 from mapping.data.source import DataStore
 from mapping.data.store import WorldStore
 from mapping.geometry import BevMask
@@ -51,6 +52,13 @@ def validation_masks(store: LabelStore, tokens: tuple[str, ...]) -> dict[str, Be
     if not tokens or not all(t in store for t in tokens):
         return None
     return {t: BevMask(store.read(t).mask, store.grid) for t in tokens}
+
+
+def validation_labels(store: LabelStore, tokens: tuple[str, ...]) -> dict[str, VectorMap] | None:
+    """Pseudo-labels of the validation samples (None unless the store covers all): length diagnostics."""
+    if not tokens or not all(t in store for t in tokens):
+        return None
+    return {t: store.read(t).vectors for t in tokens}
 
 
 def cached_segmentations(
@@ -175,13 +183,14 @@ def build_trainer(
         centerlines=centerline_targets(store, data, data.train_split),
     )  # fmt: skip
     val_frames = keyframes(store, data.val_split)
-    val_set, masks = None, None
+    val_set, masks, val_labels = None, None, None
     if val_frames:
         # validation needs model inputs only: GT targets, no auxiliary targets
         val_cfg = dataclasses.replace(data, targets="gt", label_store=None, pv_targets="none", depth_targets=False)
         val_set = MapDataset(store.root, val_frames, val_cfg, spec, train=False,
                              centerlines=centerline_targets(store, val_cfg, data.val_split))  # fmt: skip
         masks = validation_masks(labels, val_set.tokens) if labels is not None else None
+        val_labels = validation_labels(labels, val_set.tokens) if labels is not None else None
     if ctx.is_main:
         log.info(
             "train %s: %d samples (%s targets%s), val %d samples, device %s x %d",
@@ -191,6 +200,6 @@ def build_trainer(
         )  # fmt: skip
     return Trainer(
         model, train_set, train, make_assigner(assign_cfg),
-        device=dev, val_set=val_set, val_masks=masks, ctx=ctx, seed=seed, config=config,
+        device=dev, val_set=val_set, val_masks=masks, val_labels=val_labels, ctx=ctx, seed=seed, config=config,
         val_gt=val_set.ground_truth() if data.centerlines and val_set is not None else None,
     )  # fmt: skip

@@ -26,15 +26,16 @@ import math
 import statistics
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
-from mapping.data.io import atomic_write_bytes, atomic_write_json
+from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json
 from mapping.eval.chamfer_ap import ChamferApResult, markdown_table
+from mapping.eval.lengths import LengthStats, length_stats
 from mapping.model.model import MapModel
 from mapping.train import ddp
 from mapping.train.config import TrainConfig
@@ -42,6 +43,7 @@ from mapping.train.dataset import Batch, MapDataset, collate
 from mapping.train.evaluation import evaluate, mean_ap_summary, predict
 from mapping.train.losses import Losses, MapCriterion
 from mapping.train.matching import Assigner
+from mapping.train.run_report import EpochRecord, EvalEntry, RunReport
 from mapping.train.semisup import checkpoint_steps, flatten_config, load_pretrained_weights
 
 log = logging.getLogger("mapping.train")
@@ -72,42 +74,22 @@ def lr_factor(step: int, total_steps: int, cfg: TrainConfig) -> float:
 class TrainState:
     epoch: int = 0  # completed epochs
     step: int = 0  # optimiser steps taken
-    history: list[dict] = field(default_factory=list)  # per epoch: epoch, step, mean losses
-    evals: list[dict] = field(default_factory=list)  # per evaluation: epoch, step, results
+    history: list[EpochRecord] = field(default_factory=list)
+    evals: list[EvalEntry] = field(default_factory=list)
 
+    def to_json(self) -> dict:
+        """Plain JSON types only (a checkpoint stays loadable without pickled classes)."""
+        return {"epoch": self.epoch, "step": self.step, "history": [h.to_json() for h in self.history],
+                "evals": [e.to_json() for e in self.evals]}
 
-@dataclass(frozen=True)
-class RunReport:
-    name: str
-    device: str
-    world_size: int
-    epochs: int  # completed
-    steps: int
-    train_samples: int
-    val_samples: int
-    seconds: float  # wall clock of this process's fit() (a resumed run counts its part)
-    step_seconds_median: float  # one optimiser step incl. assignment, without data loading
-    data_seconds_median: float  # waiting for the next batch
-    losses: dict[str, float]  # last epoch's mean of each term
-    history: list[dict]
-    evals: list[dict]
-
-    def markdown(self) -> str:
-        lines = [
-            f"# Training run `{self.name}`",
-            "",
-            f"- device: {self.device} x {self.world_size} process(es)",
-            f"- epochs {self.epochs}, optimiser steps {self.steps}, train samples {self.train_samples}, "
-            f"val samples {self.val_samples}",
-            f"- wall clock {self.seconds:.1f} s; median step {self.step_seconds_median * 1e3:.0f} ms "
-            f"(+ {self.data_seconds_median * 1e3:.0f} ms data)",
-            "- last epoch losses: " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(self.losses.items()) if "." not in k),
-            "",
-        ]
-        if self.evals:
-            last = self.evals[-1]
-            lines += [f"## Validation AP (epoch {last['epoch']}, step {last['step']})", "", last["markdown"]]
-        return "\n".join(lines) + "\n"
+    @staticmethod
+    def from_json(d: dict, where: str = "state") -> "TrainState":
+        try:
+            return TrainState(int(d["epoch"]), int(d["step"]),
+                              [EpochRecord.from_json(h, f"{where}.history[{i}]") for i, h in enumerate(d["history"])],
+                              [EvalEntry.from_json(e, f"{where}.evals[{i}]") for i, e in enumerate(d["evals"])])
+        except (KeyError, TypeError) as e:
+            raise DataError(f"{where}: not a training state (missing field {e!r})") from e
 
 
 def _config_changes(old: dict, new: dict) -> list[str]:
@@ -132,6 +114,7 @@ class Trainer:
         val_set: MapDataset | None = None,
         val_gt: dict | None = None,
         val_masks: dict | None = None,
+        val_labels: dict | None = None,
         ctx: ddp.DistContext = ddp.DistContext(),
         seed: int = 0,
         config: dict | None = None,
@@ -147,6 +130,7 @@ class Trainer:
         self.net = ddp.wrap(self.model, ctx, device, find_unused=unused)
         self.criterion = MapCriterion(cfg.loss, ddp.reduce_mean if ctx.distributed else None)
         self.train_set, self.val_set, self.val_gt, self.val_masks = train_set, val_set, val_gt, val_masks
+        self.val_labels = val_labels  # {token: VectorMap} pseudo-labels of the val samples: length diagnostics
         pin = device.type == "cuda"
         n = train_set.cfg.num_workers
         self.loader, self.sampler = ddp.train_loader(train_set, cfg.batch_size, ctx, seed, collate, n, pin)
@@ -255,25 +239,25 @@ class Trainer:
 
     def evaluate(self) -> list[ChamferApResult]:
         """Chamfer AP of the current model on the validation set (rank 0; others get [])."""
+        return self._evaluate()[0]
+
+    def _evaluate(self) -> tuple[list[ChamferApResult], LengthStats | None]:
+        """AP and the per-class length diagnostics (mapping.eval.lengths) from one pass of predictions."""
         if self.val_set is None or not self.ctx.is_main:
-            return []
+            return [], None
         workers = self.val_set.cfg.num_workers
         loader = DataLoader(self.val_set, batch_size=self.cfg.eval_batch_size, collate_fn=collate, num_workers=workers)
         preds = predict(self.model, loader, self.device, self.cfg.eval_max_predictions, self.amp)
         gt = self.val_gt if self.val_gt is not None else {k.sample.token: k.sample.map_ego for k in self.val_set.frames}
-        return evaluate(preds, gt, self.val_masks)
+        return evaluate(preds, gt, self.val_masks), length_stats(preds, gt, self.val_masks, self.val_labels)
 
-    def _record_eval(self, results: list[ChamferApResult]) -> None:
+    def _record_eval(self, results: list[ChamferApResult], lengths: LengthStats | None = None) -> None:
         if not results:
             return
-        entry = {
-            "epoch": self.state.epoch,
-            "step": self.state.step,
-            "results": [r.to_dict() for r in results],
-            "markdown": markdown_table(results, per_threshold=True),
-        }
+        entry = EvalEntry(self.state.epoch, self.state.step, tuple(results),
+                          markdown_table(results, per_threshold=True), lengths)  # fmt: skip
         self.state.evals.append(entry)
-        log.info("epoch %d validation AP\n%s", self.state.epoch, entry["markdown"])
+        log.info("epoch %d validation AP\n%s", self.state.epoch, entry.markdown)
         if self.writer is not None:
             for k, v in mean_ap_summary(results).items():
                 self.writer.add_scalar(f"val/{k}", v, self.state.step)
@@ -286,18 +270,18 @@ class Trainer:
             finished = self.state.step >= (epoch + 1) * len(self.loader)  # False: stopped by max_steps
             if finished:
                 self.state.epoch += 1
-                self.state.history.append({"epoch": self.state.epoch, "step": self.state.step, "losses": means})
+                self.state.history.append(EpochRecord(self.state.epoch, self.state.step, means))
             last = self._done()
             if self.cfg.eval_every and finished and self.state.epoch % self.cfg.eval_every == 0 and not last:
-                self._record_eval(self.evaluate())
+                self._record_eval(*self._evaluate())
                 ddp.barrier(self.ctx)
             if last or (finished and self.state.epoch % self.cfg.checkpoint_every == 0):
                 self._checkpoint(epoch_file=finished)
-        self._record_eval(self.evaluate())
+        self._record_eval(*self._evaluate())
         ddp.barrier(self.ctx)
         report = self.report(time.perf_counter() - t0)
         if self.ctx.is_main and self.log_dir is not None:
-            atomic_write_json(self.log_dir / "report.json", {**asdict(report), "config": self.config})
+            atomic_write_json(self.log_dir / "report.json", report.to_json())
             atomic_write_bytes(self.log_dir / "report.md", report.markdown().encode())
         if self.writer is not None:
             self.writer.flush()
@@ -316,9 +300,10 @@ class Trainer:
             seconds=seconds,
             step_seconds_median=med(self._step_times),
             data_seconds_median=med(self._data_times),
-            losses=self.state.history[-1]["losses"] if self.state.history else {},
-            history=list(self.state.history),
-            evals=list(self.state.evals),
+            losses=self.state.history[-1].losses if self.state.history else {},
+            history=tuple(self.state.history),
+            evals=tuple(self.state.evals),
+            config=self.config,
         )
 
     # ------------------------------------------------------------------ checkpoints
@@ -329,7 +314,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
-            "state": asdict(self.state),
+            "state": self.state.to_json(),
             "rng": {
                 "torch": torch.get_rng_state(),
                 "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
@@ -356,7 +341,7 @@ class Trainer:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.scaler.load_state_dict(ckpt["scaler"])
-        self.state = TrainState(**ckpt["state"])
+        self.state = TrainState.from_json(ckpt["state"], f"{path}: state")
         changed = _config_changes(ckpt.get("config") or {}, self.config)
         if changed:
             log.warning("resuming %s with a different config: %s", path, ", ".join(changed[:10]))
