@@ -4,10 +4,12 @@
     python scripts/report.py report=gpu                    # the full set of runs on one GPU (a few hours)
     python scripts/report.py report=gpu report.run_missing=false   # only collect what is finished
     python scripts/report.py report=gpu report.out_dir=/tmp/results
+    python scripts/report.py report=bench_gpu              # the bench world's report from its committed summaries
 
-Runs what is missing (scripts/train.py and scripts/make_pseudolabels.py as subprocesses with
-explicit overrides, in <report.runs_dir>/<preset>/<run>-<hash>/: label runs one at a time and
-first, then up to report.parallel training runs side by side), collects the
+Runs what is missing (worker processes calling the library entry points that scripts/train.py and
+scripts/make_pseudolabels.py call, with explicit overrides, in <report.runs_dir>/<preset>/<run>-<hash>/:
+label runs one at a time and first, then up to report.parallel training runs side by side, within
+report.deadline_s), collects the
 finished ones and writes Tab. 1, 2, 3, S1 and Fig. 5, 7 as markdown + PNG into report.out_dir
 (default docs/results/<preset>/). A rerun reuses every finished run; an interrupted run resumes
 (training from its last checkpoint, labels from their cached stages). Presets: conf/report/.
@@ -18,23 +20,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from mapping.configs import register_configs, to_dataclass
-from mapping.report.config import ReportConfig
+from mapping.configs import to_dataclass
+from mapping.report.config import ReportConfig, register_report_app
 
 REPO = Path(__file__).resolve().parents[1]
 
-register_configs()
-ConfigStore.instance().store(
-    name="report_app",
-    node={
-        "defaults": [{"report": "cpu_smoke"}, "_self_"],
-        "data_root": "${oc.env:PMT_DATA_ROOT,data}",  # relative to the working directory, as scripts/train.py
-        "hydra": {"job": {"chdir": False}, "run": {"dir": "${report.runs_dir}/${report.name}/hydra/${now:%Y%m%d-%H%M%S}"}},
-    },
-)
+register_report_app()
 
 
 @hydra.main(config_path="../conf", config_name="report_app", version_base="1.3")

@@ -162,16 +162,15 @@ def test_store_references_resolve_from_the_label_run(tmp_path):
 
 
 def test_failed_launch_is_recorded(tmp_path):
-    planned = plan(small_preset(), tmp_path)
-    out = launch(planned["gt"], planned, python="false")  # a real process that fails
-    assert out.status == "failed" and out.message.startswith("exit 1; log: ")
+    """A run goes to a worker process that calls the library; a failing run's record names its error."""
+    planned = plan(small_preset(runs={"gt": RunSpec("train", ("+exp=gt", "train.no_such_key=1"))},
+                                tab1=(), tab2=(), tab_s1=(), fig5=(), fig7=None), tmp_path)  # fmt: skip
+    out = launch(planned["gt"], planned)
+    assert out.status == "failed" and out.message.startswith("exit 1 (") and "no_such_key" in out.message, out.message
     record = json.loads((planned["gt"].folder / "run.json").read_text())
     assert record["returncode"] == 1 and record["status"] == "failed" and record["command"][1] == "scripts/train.py"
-    fake = tmp_path / "fake_python"
-    fake.write_text("#!/bin/sh\necho 'Traceback (most recent call last):'\necho 'ValueError: no samples left: coverage'\nexit 1\n")
-    fake.chmod(0o755)
-    out = launch(planned["lost"], planned, python=str(fake))
-    assert out.message.startswith("exit 1 (ValueError: no samples left: coverage); log: "), out.message
+    log = (planned["gt"].folder / "run.log").read_text()
+    assert "[report worker] train" in log and "Traceback" in log
 
 
 class FakeLauncher:

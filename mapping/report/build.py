@@ -1,9 +1,12 @@
 """One preset -> its runs (launched when missing) -> README.md, PNGs, runs.json and preset.yaml in out_dir.
 
-README.md holds Tab. 1, Tab. 2, Tab. 3, Tab. S1, Fig. 5 (+ its numbers) and Fig. 7 (+ its
-numbers); every row links to the run folder it reads, and the last section lists each run's
-status, folder and exact command line. A run that failed, is blocked by a failed dependency
-or was not run (report.run_missing=false) shows its status in place of numbers.
+README.md holds Tab. 1, Tab. 2, Tab. 3, Tab. S1, Fig. 5 (+ its numbers), Fig. 7 (+ its
+numbers), the boundary study and the claims table; every row links to the run folder (or the
+committed summary, report.summaries_dir) it reads; "What is missing" lists every run without a
+result with its exact command and the preset's resume hint, and the last section lists each
+run's status, folder and command line. A run that failed, is blocked by a failed dependency, was
+cut or deferred by the deadline, or was not run (report.run_missing=false) shows its status in
+place of numbers. Seeded rows show mean ± std over their seeds.
 """
 
 from __future__ import annotations
@@ -18,14 +21,20 @@ from omegaconf import OmegaConf
 
 from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json
 from mapping.report import figures, tables
+from mapping.report.claims import tab_claims
 from mapping.report.collect import read_label_eval, read_train_result
 from mapping.report.config import ReportConfig
 from mapping.report.runs import (
-    SCRIPT_FILES, Outcome, PlannedRun, command, control_run, execute, fraction_tag, gt_only_run, plan,
+    NOT_AVAILABLE, REPO, SCRIPT_FILES, Outcome, PlannedRun, command, control_run, execute, fraction_tag, gt_only_run,
+    members, plan,
 )
+from mapping.report.stats import mean_std
+from mapping.report.summaries import summary_size, write_summary
 
 
-def _status(o: Outcome) -> str:
+def _status(o: Outcome, run: PlannedRun | None = None) -> str:
+    if o.status == "finished" and run is not None and not run.local:
+        return "finished (summary)"
     return {"finished": "finished (found)", "ran": f"ran ({o.seconds:.0f} s)"}.get(o.status, f"{o.status}: {o.message}")
 
 
@@ -41,14 +50,20 @@ def collect(planned: dict[str, PlannedRun], outcomes: dict[str, Outcome]) -> tup
     """Results of the finished runs and a status line per run."""
     results, status = {}, {}
     for run_id, run in planned.items():
-        status[run_id] = _status(outcomes[run_id])
+        status[run_id] = _status(outcomes[run_id], run)
         if not run.finished:
             continue
+        where = run.result_folder
         try:
-            results[run_id] = read_train_result(run.folder) if run.script == "train" else read_label_eval(run.folder)
+            results[run_id] = read_train_result(where) if run.script == "train" else read_label_eval(where)
         except (DataError, KeyError, ValueError) as e:
             status[run_id] = f"unreadable: {e}"
     return results, status
+
+
+def _link_folder(run: PlannedRun) -> Path:
+    """What a row links to: the committed summary when there is one (run folders live outside the repository)."""
+    return run.summary if run.summary is not None and run.summary.is_dir() else run.result_folder
 
 
 def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: dict[str, Outcome], out_dir: Path,
@@ -56,7 +71,7 @@ def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: di
     """README.md + figures + runs.json into out_dir from the runs' current state."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results, status = collect(planned, outcomes)
-    runs = tables.Runs({i: r.folder for i, r in planned.items()}, status, results, out_dir)
+    runs = tables.Runs({i: _link_folder(r) for i, r in planned.items()}, status, results, out_dir, members(cfg))
     done = sum(1 for i in planned if i in results)
     md = [f"# Reproduction report `{cfg.name}`", "",
           f"{done} of {len(planned)} runs finished; built in {seconds / 60:.1f} min. AP in %, Chamfer AP at "
@@ -83,7 +98,16 @@ def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: di
                tables.tab_coverage(cfg.fig5, runs, cfg.fig5_split), ""]  # fmt: skip
     if cfg.fig7 is not None:
         md += _curve_section(cfg, runs, out_dir)
-    md += ["## Runs", "", tables.tab_runs(planned, runs, {i: _command_text(r, planned) for i, r in planned.items()}), ""]
+    if cfg.tab_boundary:
+        md += ["## Boundaries: AP and drawn length (validation split)", "",
+               "Lengths are means per validation sample (m): predictions scoring >= 0.3, the GT over the full range "
+               "and inside the observed mask, the pseudo-labels (mapping.eval.lengths).", "",
+               tables.tab_boundary(cfg.tab_boundary, runs), ""]  # fmt: skip
+    if cfg.claims:
+        md += ["## Claims", "", CLAIMS_RULE, "", tab_claims(cfg.claims, runs, cfg.tab1_split, cfg.fig5_split), ""]
+    commands = {i: _command_text(r, planned) for i, r in planned.items()}
+    md += _missing_section(cfg, planned, outcomes, commands)
+    md += ["## Runs", "", tables.tab_runs(planned, runs, commands), ""]
     atomic_write_bytes(out_dir / "README.md", "\n".join(md).encode())
     atomic_write_json(out_dir / "runs.json", {
         i: {"script": r.script, "folder": str(r.folder), "status": status[i], "overrides": list(r.overrides),
@@ -95,41 +119,87 @@ def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: di
     return out_dir / "README.md"
 
 
+CLAIMS_RULE = (
+    "Each claim is a paired difference over the seeds both rows finished (same seed: same initialisation and "
+    "data order), in AP points. Verdict: **holds** when the one-sided 95 % lower bound mean - t se of the "
+    "difference is above 0 (se = std / sqrt(n), t the Student quantile with n - 1 degrees of freedom: a paired "
+    "one-sided t-test at 5 %), **fails** when the upper bound mean + t se is below 0, **inconclusive** "
+    "otherwise or with fewer than 2 seeds. Label runs are deterministic: one difference (n = 1), its sign decides."
+)
+
+
+def _missing_section(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: dict[str, Outcome],
+                     commands: dict[str, str]) -> list[str]:  # fmt: skip
+    missing = [i for i, o in outcomes.items() if o.status in NOT_AVAILABLE]
+    if not missing:
+        return []
+    lines = ["## What is missing", "",
+             f"{len(missing)} of {len(planned)} runs have no result yet."
+             + (f" To resume: {cfg.resume_hint}" if cfg.resume_hint else ""), "",
+             "| run | status | command |", "|---|---|---|"]  # fmt: skip
+    for i in missing:
+        cmd = commands[i].replace("|", "\\|")
+        lines.append(f"| {i} | {outcomes[i].status}: {outcomes[i].message.replace('|', '/')} | `{cmd}` |")
+    return lines + [""]
+
+
 def _curve_section(cfg: ReportConfig, runs: tables.Runs, out_dir: Path) -> list[str]:
     curve = cfg.fig7
     points = [(f, f"semisup_f{fraction_tag(f)}", gt_only_run(cfg, f)) for f in curve.fractions]
 
-    def mean(run_id: str) -> float | None:
-        r = runs.train(run_id)
-        return r.full.mean if r else None
+    def stat(run_id: str) -> tuple[float | None, float | None]:  # mean and std over seeds (None: no run)
+        rs = runs.trains(run_id)
+        if not rs:
+            return None, None
+        m, sd, _ = mean_std([r.full.mean for r in rs])
+        return m, sd
 
     controls = [control_run(f) for f in curve.fractions] if curve.equal_steps_control else None
-    figures.semisup_figure([p[0] for p in points], [mean(p[2]) for p in points], [mean(p[1]) for p in points],
-                           mean(curve.pretrain), out_dir / "fig7_semisup.png",
-                           [mean(c) for c in controls] if controls else None)  # fmt: skip
+    gt, semi = [stat(p[2]) for p in points], [stat(p[1]) for p in points]
+    ctl = [stat(c) for c in controls] if controls else None
+    figures.semisup_figure([p[0] for p in points], [g[0] for g in gt], [x[0] for x in semi], stat(curve.pretrain)[0],
+                           out_dir / "fig7_semisup.png", [c[0] for c in ctl] if ctl else None,
+                           std=([g[1] for g in gt], [x[1] for x in semi], [c[1] for c in ctl] if ctl else None))  # fmt: skip
     how = (f"epochs = round({curve.base_epochs} / fraction) (about equal optimiser steps)" if curve.scale_epochs
            else "the same epochs at every fraction")  # fmt: skip
     control = (" The equal-steps GT-only runs also train the pre-training run's optimiser steps "
                "(train.extend_by_steps_of), so they match pre-training + fine-tuning in steps." if controls else "")
+    seeds = " Seeded points: mean ± std over seeds (error bars), gains paired by seed." if runs.seeded(points[0][1]) else ""
     return ["## Fig. 7: semi-supervised training", "",
             f"Pre-trained run: `{curve.pretrain}`; fine-tuning and GT-only runs train on the GT of whole "
-            f"training trips (data.gt_fraction, nested subsets), {how}.{control}", "",
+            f"training trips (data.gt_fraction, nested subsets), {how}.{control}{seeds}", "",
             "![Fig. 7](fig7_semisup.png)", "", tables.tab_curve(points, curve.pretrain, runs, controls), ""]  # fmt: skip
 
 
+def _data_root(cfg: ReportConfig) -> str | None:
+    """The data_root= of the preset's common overrides (summaries write paths under it relative to it)."""
+    roots = [o.split("=", 1)[1] for o in cfg.common if o.startswith("data_root=")]
+    return roots[-1] if roots else None
+
+
 def build_report(cfg: ReportConfig, runs_root: str | Path, out_dir: str | Path,
-                 log: Callable[[str], None] = print) -> Path:  # fmt: skip
-    """Plan the preset's runs, launch the missing ones (cfg.run_missing), write the report; its README path."""
+                 log: Callable[[str], None] = print, repo: str | Path = REPO) -> Path:  # fmt: skip
+    """Plan the preset's runs, launch the missing ones (cfg.run_missing, within cfg.deadline_s), copy every
+    finished run's summary into cfg.summaries_dir, write the report; its README path."""
     t0 = time.perf_counter()
-    planned = plan(cfg, runs_root)
-    log(f"[report] {cfg.name}: {len(planned)} runs, {sum(r.finished for r in planned.values())} finished, "
-        f"under {Path(runs_root) / cfg.name}")  # fmt: skip
-    outcomes = execute(planned, cfg.run_missing, cfg.timeout_s, log, cfg.parallel)
+    planned = plan(cfg, runs_root, repo)
+    log(f"[report] {cfg.name}: {len(planned)} runs, {sum(r.finished for r in planned.values())} finished "
+        f"({sum(r.local for r in planned.values())} here), under {Path(runs_root) / cfg.name}")  # fmt: skip
+
+    def summarise(run_id: str) -> None:
+        run = planned[run_id]
+        if run.summary is not None:
+            write_summary(run.folder, run.script, run.summary, _data_root(cfg), Path(repo))
+
+    outcomes = execute(planned, cfg.run_missing, cfg.timeout_s, log, cfg.parallel, deadline_s=cfg.deadline_s,
+                       on_finish=summarise)  # fmt: skip
     path = write_report(cfg, planned, outcomes, Path(out_dir), time.perf_counter() - t0)
-    bad = {i: o for i, o in outcomes.items() if o.status in ("failed", "blocked", "missing")}
+    bad = {i: o for i, o in outcomes.items() if o.status in NOT_AVAILABLE}
     for i, o in bad.items():
         log(f"[report] {i}: {o.status}: {o.message}")
+    if cfg.summaries_dir:
+        where = Path(repo) / cfg.summaries_dir
+        log(f"[report] summaries: {where} ({summary_size(where) / 2**20:.2f} MiB: they travel with every GPU call)")
     log(f"[report] wrote {path} ({len(planned) - len(bad)} of {len(planned)} runs available) "
         f"in {time.perf_counter() - t0:.0f} s")  # fmt: skip
     return path
-

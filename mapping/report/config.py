@@ -40,10 +40,26 @@ class RunSpec:
     # `scripts/train.py -m ...` multirun: read from there (and run into it when missing)
     # instead of <runs_dir>/<preset>/<id>-<hash>
     folder: Optional[str] = None
+    # training runs: one run per seed (id <id>_s<seed>, override seed=<seed>); None: report.seeds; () / [] with
+    # report.seeds empty: a single run under its own id
+    seeds: Optional[tuple[int, ...]] = None
+    # label runs: processes that share the run's reconstruction groups (labels.shard / num_shards), side by side
+    shards: int = 1
+    estimate_s: float = 0.0  # expected wall clock with report.parallel runs side by side (0: unknown); see deadline_s
+    tier: int = 0  # runs plan by tier, then in preset order (label runs and dependencies first regardless)
+    # runs this one waits for without referring to them (a pseudo-label run after the label run that builds its
+    # store, so that a deferred or cut label run defers it instead of letting it build the store itself)
+    after: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         _tuple(self, "overrides")
+        _tuple(self, "after")
+        if self.seeds is not None:
+            _tuple(self, "seeds")
         _check(self.script in SCRIPTS, f"report.runs.*.script must be one of {SCRIPTS}, got {self.script!r}")
+        _check(self.shards >= 1, f"report.runs.*.shards must be >= 1, got {self.shards}")
+        _check(self.shards == 1 or self.script == "labels", "report.runs.*.shards applies to label runs only")
+        _check(self.estimate_s >= 0, f"report.runs.*.estimate_s must be >= 0, got {self.estimate_s}")
 
 
 @dataclass
@@ -56,6 +72,36 @@ class Row:
 
     def __post_init__(self) -> None:
         _check(bool(self.label) and bool(self.run), f"report rows need a label and a run, got {self!r}")
+
+
+METRICS = ("full", "observed")
+CLAIM_CLASSES = ("mean", "ped_crossing", "divider", "boundary")
+
+
+@dataclass
+class Claim:
+    """One of the paper's claims, tested as a paired difference across seeds (mapping.report.stats).
+
+    difference per seed = metric(run) - metric(baseline), or metric(run) - threshold without a
+    baseline (a level the claim asks for, e.g. GT >= 60 %); the claim says this is > 0.
+    Label runs (no seeds) give one difference.
+    """
+
+    label: str = ""
+    run: str = ""
+    baseline: Optional[str] = None
+    threshold: Optional[float] = None  # in [0, 1], with no baseline
+    metric: str = "full"  # full | observed (label runs: that area's AP over report.tab1_split)
+    cls: str = "mean"  # mean (mAP) or a class's AP; "coverage": mean coverage m (label runs, report.fig5_split)
+    paper: str = ""  # the paper's number(s), as text (e.g. "8.2 vs 6.7 (+1.5)")
+
+    def __post_init__(self) -> None:
+        _check(bool(self.label) and bool(self.run), f"report.claims need a label and a run, got {self!r}")
+        _check((self.baseline is None) != (self.threshold is None),
+               f"report.claims {self.label!r}: give either a baseline run or a threshold")  # fmt: skip
+        _check(self.metric in METRICS, f"report.claims {self.label!r}: metric must be one of {METRICS}")
+        _check(self.cls in (*CLAIM_CLASSES, "coverage"), f"report.claims {self.label!r}: cls must be one of "
+               f"{(*CLAIM_CLASSES, 'coverage')}, got {self.cls!r}")  # fmt: skip
 
 
 @dataclass
@@ -75,8 +121,14 @@ class CurveConfig:
     # a third curve: GT-only runs that also train the pre-training run's steps (train.extend_by_steps_of),
     # so that both curves get as many optimiser steps in all (gt_steps_f<f>)
     equal_steps_control: bool = False
+    seeds: Optional[tuple[int, ...]] = None  # None: report.seeds (each seed fine-tunes that seed's pre-training)
+    estimate_s: float = 0.0  # expected wall clock of one fine-tuning / GT-only run (report.deadline_s)
+    control_estimate_s: float = 0.0  # ... of one equal-steps control run
+    tier: int = 0  # plan tier of the generated runs (RunSpec.tier)
 
     def __post_init__(self) -> None:
+        if self.seeds is not None:
+            _tuple(self, "seeds")
         _tuple(self, "fractions")
         _tuple(self, "semisup")
         _tuple(self, "gt_only")
@@ -110,6 +162,26 @@ class ReportConfig:
     tab_s1: tuple[Row, ...] = ()  # label runs: post-processing sweep (group = swept parameter)
     fig5: tuple[Row, ...] = ()  # label runs: coverage distributions
     fig7: Optional[CurveConfig] = None
+    tab_boundary: tuple[Row, ...] = ()  # training runs: the boundary study (AP + predicted / GT / label lengths)
+    claims: tuple[Claim, ...] = ()  # the claims table: paired differences across seeds and a verdict
+    seeds: tuple[int, ...] = ()  # seeds of every training run whose spec leaves them unset
+    # Spread of the report over several GPU sessions: a finished run's summary (compact report.json /
+    # label_eval.json, run.json) is copied to <summaries_dir>/<run folder name>/, relative to the repository
+    # root; a run whose folder is gone but whose summary is there counts as finished (tables read the summary).
+    summaries_dir: Optional[str] = None
+    # Wall-clock budget of one report call in seconds (0: none): a run starts only when its estimate_s x
+    # estimate_scale still fits; runs still going at the deadline are stopped (training resumes from its
+    # last epoch checkpoint, labels from their finished groups) and reported as "cut".
+    deadline_s: int = 0
+    estimate_scale: float = 1.0
+    resume_hint: str = ""  # how to finish the missing runs (e.g. a gpu_session.sh phase), printed with each
+    # overrides of the label runs and of every run that depends on one (trained on its labels, or on a model
+    # trained on them): a label condition of a preset that composes another (e.g. the realistic segmenter of
+    # issue #17), leaving the runs that never see labels (GT) with the other preset's folders and summaries.
+    # A switch that changes the GT itself (annotation conventions) belongs in `common`.
+    label_variant: tuple[str, ...] = ()
+    label_variant_required: bool = False  # planning refuses an empty label_variant (a preset waiting for its values)
+    exclude: tuple[str, ...] = ()  # run ids of `runs` not planned (a preset composing another drops some of its runs)
     # which keyframes the label tables read (label_eval.json scores each split and "all"; a split
     # the run did not label falls back to "all"): the paper scores labels on the validation set
     # (Tab. 1, Tab. S1) and plots the coverage of the training samples (Fig. 5)
@@ -118,10 +190,32 @@ class ReportConfig:
     fig5_split: str = "train"
 
     def __post_init__(self) -> None:
-        for name in ("common", "train_common", "labels_common", "tab1", "tab2", "tab3", "tab_s1", "fig5"):
+        for name in ("common", "train_common", "labels_common", "tab1", "tab2", "tab3", "tab_s1", "fig5",
+                     "tab_boundary", "claims", "seeds", "label_variant", "exclude"):
             _tuple(self, name)
         _check(bool(_ID.match(self.name)), f"report.name must be a folder name ([A-Za-z0-9_.-]), got {self.name!r}")
         for run_id in self.runs:
             _check(bool(_ID.match(run_id)), f"report.runs: run id {run_id!r} must match [A-Za-z0-9_.-]+")
         _check(self.timeout_s >= 0, f"report.timeout_s must be >= 0, got {self.timeout_s}")
         _check(self.parallel >= 1, f"report.parallel must be >= 1, got {self.parallel}")
+        _check(self.deadline_s >= 0, f"report.deadline_s must be >= 0, got {self.deadline_s}")
+        _check(self.estimate_scale > 0, f"report.estimate_scale must be > 0, got {self.estimate_scale}")
+        _check(len(set(self.seeds)) == len(self.seeds), f"report.seeds repeat: {self.seeds}")
+
+
+def register_report_app() -> None:
+    """The `report_app` root config of scripts/report.py and scripts/report_session.py: a report preset and data_root."""
+    from hydra.core.config_store import ConfigStore  # noqa: PLC0415
+
+    from mapping.configs import register_configs  # noqa: PLC0415
+
+    register_configs()
+    ConfigStore.instance().store(
+        name="report_app",
+        node={
+            "defaults": [{"report": "cpu_smoke"}, "_self_"],
+            "data_root": "${oc.env:PMT_DATA_ROOT,data}",  # relative to the working directory, as scripts/train.py
+            "hydra": {"job": {"chdir": False},
+                      "run": {"dir": "${report.runs_dir}/${report.name}/hydra/${now:%Y%m%d-%H%M%S}"}},
+        },
+    )

@@ -62,18 +62,26 @@ def semisup_figure(
     pretrained: float | None,
     path: str | Path,
     gt_equal_steps: Sequence[float | None] | None = None,
+    std: tuple[Sequence[float | None], Sequence[float | None], Sequence[float | None] | None] | None = None,
 ) -> Path:
     """mAP values in [0, 1] per fraction (None: run missing, the point is left out); gt_equal_steps:
-    the equal-total-steps GT-only curve, drawn when given."""
+    the equal-total-steps GT-only curve, drawn when given; std: per curve (GT only, semi-supervised,
+    equal steps) the std over seeds, drawn as error bars."""
     fig, ax = plt.subplots(figsize=(5.0, 3.4))
     x = np.asarray(fractions, float) * 100.0
-    series = [("GT only", gt_only, "o"), ("pre-trained on pseudo-labels + GT", semisup, "s")]
+    stds = std or (None, None, None)
+    series = [("GT only", gt_only, "o", stds[0]), ("pre-trained on pseudo-labels + GT", semisup, "s", stds[1])]
     if gt_equal_steps is not None:
-        series.append(("GT only, equal total steps", gt_equal_steps, "^"))
-    for label, ys, marker in series:
-        pts = [(xi, 100.0 * y) for xi, y in zip(x, ys) if y is not None]
+        series.append(("GT only, equal total steps", gt_equal_steps, "^", stds[2]))
+    for label, ys, marker, sd in series:
+        pts = [(xi, 100.0 * y, 100.0 * (sd[k] or 0.0) if sd is not None else 0.0)
+               for k, (xi, y) in enumerate(zip(x, ys)) if y is not None]  # fmt: skip
         if pts:
-            ax.plot(*zip(*pts), marker=marker, label=label)
+            px, py, pe = zip(*pts)
+            if any(pe):
+                ax.errorbar(px, py, yerr=pe, marker=marker, label=label, capsize=3)
+            else:
+                ax.plot(px, py, marker=marker, label=label)
     if pretrained is not None:
         ax.axhline(100.0 * pretrained, color="grey", linestyle="--", linewidth=1, label="pseudo-labels only (0 % GT)")
     values = (*gt_only, *semisup, *(gt_equal_steps or ()), pretrained)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from mapping.report.collect import CLASSES, ApScores, LabelResult, TrainResult
 from mapping.report.config import Row
+from mapping.report.stats import mean_std, paired
 
 AP_HEAD = "ped. | div. | bdry. | mean"
 DASH = "–"
@@ -33,14 +34,22 @@ def link(folder: Path, out_dir: Path, text: str) -> str:
 
 
 class Runs:
-    """What the tables read: per run id its folder, outcome status / message and collected result."""
+    """What the tables read: per run id its folder, outcome status / message and collected result;
+    `members` maps a spec id to its runs (its seeds' runs, or itself)."""
 
     def __init__(self, folders: Mapping[str, Path], status: Mapping[str, str], results: Mapping[str, object],
-                 out_dir: Path):  # fmt: skip
+                 out_dir: Path, members: Mapping[str, Sequence[str]] | None = None):  # fmt: skip
         self.folders, self.status, self.results, self.out_dir = folders, status, results, out_dir
+        self.members = dict(members or {})
+
+    def ids(self, run_id: str) -> tuple[str, ...]:
+        return tuple(self.members.get(run_id, (run_id,)))
 
     def ref(self, run_id: str) -> str:
-        """The run's link, or its status when it has no result."""
+        """The run's link (one per seed), or its status when it has no result."""
+        ids = self.ids(run_id)
+        if len(ids) > 1:
+            return ", ".join(self.ref(i) for i in ids)
         if run_id not in self.results:
             return f"{run_id}: {self.status.get(run_id, 'not planned')}"
         return link(self.folders[run_id], self.out_dir, run_id)
@@ -49,9 +58,32 @@ class Runs:
         r = self.results.get(run_id)
         return r if isinstance(r, TrainResult) else None
 
+    def trains(self, run_id: str) -> list[TrainResult]:
+        """The finished runs of a spec id (one per seed that finished)."""
+        return [r for r in (self.train(i) for i in self.ids(run_id)) if r is not None]
+
+    def seeded(self, run_id: str) -> bool:
+        return len(self.ids(run_id)) > 1
+
     def labels(self, run_id: str) -> LabelResult | None:
         r = self.results.get(run_id)
         return r if isinstance(r, LabelResult) else None
+
+
+def spread(values: Sequence[float], digits: int = 1, scale: float = 100.0) -> str:
+    """'m' for one value, 'm ± s' for several (sample std), DASH for none."""
+    m, sd, n = mean_std(values)
+    if n == 0:
+        return DASH
+    return f"{scale * m:.{digits}f}" if n == 1 else f"{scale * m:.{digits}f} ± {scale * sd:.{digits}f}"
+
+
+def ap_spread_cells(scores: Sequence[ApScores]) -> str:
+    """Per class and mean: mean ± std over seeds (mean in bold)."""
+    if not scores:
+        return " | ".join([DASH] * 4)
+    cells = [spread([s.per_class[c] for s in scores if c in s.per_class]) for c in CLASSES]
+    return " | ".join([*cells, f"**{spread([s.mean for s in scores])}**"])
 
 
 def tab1(rows: Sequence[Row], runs: Runs, split: str) -> str:
@@ -69,12 +101,57 @@ def tab1(rows: Sequence[Row], runs: Runs, split: str) -> str:
 
 
 def tab_train(rows: Sequence[Row], runs: Runs, head: str = "Training") -> str:
-    """Online model AP on the validation split, full GT (paper Tab. 2 / Tab. 3)."""
+    """Online model AP on the validation split, full GT (paper Tab. 2 / Tab. 3); seeded rows: mean ± std."""
+    if any(runs.seeded(row.run) for row in rows):
+        return _tab_train_seeds(rows, runs, head)
     lines = [f"| {head} | {AP_HEAD} | train samples | steps | minutes | run |", "|---|" + "---:|" * 7 + "---|"]
     for row in rows:
         r = runs.train(row.run)
         extra = f"{r.train_samples} | {r.steps} | {r.seconds / 60:.1f}" if r else " | ".join([DASH] * 3)
         lines.append(f"| {row.label} | {ap_cells(r.full if r else None)} | {extra} | {runs.ref(row.run)} |")
+    return "\n".join(lines)
+
+
+def _tab_train_seeds(rows: Sequence[Row], runs: Runs, head: str) -> str:
+    lines = [f"| {head} | {AP_HEAD} | seeds | observed mAP | train samples | steps | minutes / run | runs |",
+             "|---|" + "---:|" * 9 + "---|"]  # fmt: skip
+    for row in rows:
+        rs = runs.trains(row.run)
+        n = f"{len(rs)} of {len(runs.ids(row.run))}"
+        observed = spread([r.observed.mean for r in rs if r.observed is not None])
+        extra = (f"{rs[0].train_samples} | {rs[0].steps} | {sum(r.seconds for r in rs) / len(rs) / 60:.1f}" if rs
+                 else " | ".join([DASH] * 3))  # fmt: skip
+        lines.append(f"| {row.label} | {ap_spread_cells([r.full for r in rs])} | {n} | {observed} | {extra} | "
+                     f"{runs.ref(row.run)} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def _length(v: float | None) -> str:
+    return DASH if v is None else f"{v:.1f}"
+
+
+def tab_boundary(rows: Sequence[Row], runs: Runs, cls: str = "boundary") -> str:
+    """The boundary study: AP and how much boundary the model draws against the GT and the labels
+    (mapping.eval.lengths, last validation, means over seeds of the per-sample means)."""
+    lines = [f"| Training configuration | mAP | {cls} AP | {cls} AP observed | predicted m | predicted count | "
+             "GT m | GT observed m | label m | predicted / GT | seeds | runs |",
+             "|---|" + "---:|" * 10 + "---|"]  # fmt: skip
+    for row in rows:
+        rs = runs.trains(row.run)
+        lens = [r.lengths.of(cls) for r in rs if r.lengths is not None]
+
+        def avg(name: str) -> float | None:
+            vals = [getattr(c, name) for c in lens if getattr(c, name) is not None]
+            return sum(vals) / len(vals) if vals else None
+
+        ratio = spread([c.predicted_per_gt for c in lens], digits=2, scale=1.0) if lens else DASH
+        lines.append(
+            f"| {row.label} | {spread([r.full.mean for r in rs])} | {spread([r.full.per_class.get(cls, 0.0) for r in rs])} | "
+            f"{spread([r.observed.per_class.get(cls, 0.0) for r in rs if r.observed is not None])} | "
+            f"{_length(avg('predicted_m'))} | {_length(avg('predicted_count'))} | {_length(avg('gt_m'))} | "
+            f"{_length(avg('gt_observed_m'))} | {_length(avg('label_m'))} | {ratio} | "
+            f"{len(rs)} of {len(runs.ids(row.run))} | {runs.ref(row.run)} |"
+        )  # fmt: skip
     return "\n".join(lines)
 
 
@@ -118,28 +195,39 @@ def tab_coverage(rows: Sequence[Row], runs: Runs, split: str) -> str:
     return "\n".join(lines)
 
 
+def _by_seed(results: Sequence[TrainResult]) -> dict:
+    return {r.seed: r.full.mean for r in results}
+
+
+def gain_text(a: Sequence[TrainResult], b: Sequence[TrainResult]) -> str:
+    """Paired difference a - b over common seeds: '+x.x' for one pair, '+x.x ± s.s (n)' for several."""
+    d = paired(_by_seed(a), _by_seed(b))
+    if d.n == 0:
+        return DASH
+    return f"{100 * d.mean:+.1f}" if d.n == 1 else f"{100 * d.mean:+.1f} ± {100 * d.std:.1f} ({d.n})"
+
+
 def tab_curve(
     points: Sequence[tuple[float, str, str]], pretrain: str, runs: Runs, controls: Sequence[str] | None = None
 ) -> str:
     """Fig. 7's numbers: per GT fraction the GT-only and semi-supervised mAP (validation, full GT);
-    with controls (one run id per point) also the equal-total-steps GT-only mAP and the gain over it."""
+    with controls (one run id per point) also the equal-total-steps GT-only mAP and the gain over it.
+    Seeded points: mean ± std, gains paired by seed."""
     extra_head, extra_rule = (" GT only, equal total steps | gain over it |", "---:|---:|") if controls else ("", "")
     lines = [f"| GT fraction | train samples | GT only | semi-supervised | gain |{extra_head} runs |",
              f"|---:|---:|---:|---:|---:|{extra_rule}---|"]  # fmt: skip
     for k, (f, semi_id, gt_id) in enumerate(points):
-        semi, gt = runs.train(semi_id), runs.train(gt_id)
-        n = (semi or gt).train_samples if (semi or gt) else None
-        gain = f"{100 * (semi.full.mean - gt.full.mean):+.1f}" if semi and gt else DASH
+        semi, gt = runs.trains(semi_id), runs.trains(gt_id)
+        n = (semi or gt)[0].train_samples if (semi or gt) else None
         extra, refs = "", f"{runs.ref(gt_id)}, {runs.ref(semi_id)}"
         if controls:
-            ctl = runs.train(controls[k])
-            over = f"{100 * (semi.full.mean - ctl.full.mean):+.1f}" if semi and ctl else DASH
-            extra, refs = f" {pct(ctl.full.mean if ctl else None)} | {over} |", f"{refs}, {runs.ref(controls[k])}"
-        lines.append(f"| {100 * f:g} % | {n if n is not None else DASH} | {pct(gt.full.mean if gt else None)} | "
-                     f"{pct(semi.full.mean if semi else None)} | {gain} |{extra} {refs} |")  # fmt: skip
-    pre = runs.train(pretrain)
+            ctl = runs.trains(controls[k])
+            extra, refs = f" {spread([r.full.mean for r in ctl])} | {gain_text(semi, ctl)} |", f"{refs}, {runs.ref(controls[k])}"
+        lines.append(f"| {100 * f:g} % | {n if n is not None else DASH} | {spread([r.full.mean for r in gt])} | "
+                     f"{spread([r.full.mean for r in semi])} | {gain_text(semi, gt)} |{extra} {refs} |")  # fmt: skip
+    pre = runs.trains(pretrain)
     blanks = f" {DASH} | {DASH} |" if controls else ""
-    lines.append(f"| 0 % (pre-training only) | {DASH} | {DASH} | {pct(pre.full.mean if pre else None)} | {DASH} |"
+    lines.append(f"| 0 % (pre-training only) | {DASH} | {DASH} | {spread([r.full.mean for r in pre])} | {DASH} |"
                  f"{blanks} {runs.ref(pretrain)} |")  # fmt: skip
     return "\n".join(lines)
 
