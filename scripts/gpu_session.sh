@@ -5,14 +5,62 @@
 #   bash scripts/gpu_session.sh extras    (with .gpu_extras/ = extras bundle + setup.sh)
 # Logs and JSON go to $OUT (default ./gpu_out); a short table is printed last.
 set -uo pipefail
-phase=${1:?usage: gpu_session.sh kernels|extras|recon|train|experiments}
+phase=${1:?usage: gpu_session.sh kernels|extras|recon|train|experiments|report_warp|report}
 OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-have_pytest=$(python -c "import pytest" 2>/dev/null && echo 1 || echo 0)
 run() { local name=$1; shift; echo "=== $name: $*"; "$@" > "$OUT/$name.log" 2>&1; local rc=$?; tail -n 25 "$OUT/$name.log"; echo "=== $name rc=$rc"; }
+
+# ---- report phases (issue 20): a report preset (PRESET, default bench_gpu) spread over GPU jobs.
+# A job returns <= 8 files, so phase logs go into results.tgz, not $OUT. Sequence on a fresh machine:
+#   1. report_warp  with .gpu/ (warp bundle + setup.sh; nothing else fits beside it): unpacks warp
+#   2. report       with .gpu_extras/ (extras bundle + setup.sh) and .bench/ (the last job's files, if any)
+#   3. report       again while the machine is warm (carry .bench/ anyway: a lost machine then resumes)
+# `report` = prepare (simulate the world, segment every trip: skipped when present) + unpack .bench/ (label
+# stores, checkpoints) + scripts/report.py with run_missing and a deadline (BUDGET_S of wall clock for the
+# whole job, PACK_S kept for packing) + pack ($OUT: labels-*.tar.xz, runs-*.tar, results.tgz). After each
+# job: unpack results.tgz in the repository root and commit docs/results/<preset>/ (summaries under runs/),
+# and put $OUT's files into .bench/ for the next job. DEVICE=cpu (and PRESET=bench_smoke) runs it on a CPU.
+report_phase() {
+  local t0 preset logs left rc
+  t0=$(date +%s)
+  preset=${PRESET:-bench_gpu}
+  export PMT_DATA_ROOT=${PMT_DATA_ROOT:-/tmp/d}
+  logs="$PMT_DATA_ROOT/phase_logs/$(date +%Y%m%d-%H%M%S)"
+  mkdir -p "$logs"
+  step() { local name=$1; shift; echo "=== $name: $*"; "$@" > "$logs/$name.log" 2>&1; rc=$?; tail -n 15 "$logs/$name.log"; echo "=== $name rc=$rc"; }
+  step prepare python scripts/report_session.py prepare "report=$preset"
+  [ "$rc" = 0 ] || { echo "prepare failed: see $logs/prepare.log"; cat "$logs/prepare.log" | tail -n 40; return 1; }
+  step unpack python scripts/report_session.py unpack --archives "${ARCHIVES:-.bench}" "report=$preset"
+  left=$(( ${BUDGET_S:-540} - ($(date +%s) - t0) - ${PACK_S:-60} ))
+  echo "report runs get ${left} s"
+  step runs python scripts/report.py "report=$preset" report.run_missing=true "report.deadline_s=$left" ${REPORT_ARGS:-}
+  step pack python scripts/report_session.py pack --out "$OUT" --logs "$logs" "report=$preset"
+  python scripts/report_session.py status --claims "report=$preset"
+  cat "$logs/pack.log"
+}
+
 case $phase in
+  report_warp|report) ;;
+  *)
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+    have_pytest=$(python -c "import pytest" 2>/dev/null && echo 1 || echo 0)
+    ;;
+esac
+case $phase in
+  report_warp)  # warp bundle only: unpack it on this machine for the next call (report)
+    source .gpu/setup.sh
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+    python -c "import warp; warp.init(); print('warp', warp.__version__)"
+    ;;
+  report)  # extras bundle (or a machine that has unpacked both already); DEVICE=cpu: no bundles, no GPU
+    if [ "${DEVICE:-cuda}" != cpu ]; then
+      [ -f .gpu_extras/setup.sh ] && source .gpu_extras/setup.sh
+      [ -f .gpu_extras/setup.sh ] || { [ -d /tmp/site ] && export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}"; }
+      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+    fi
+    report_phase
+    ;;
   kernels)
     source .gpu/setup.sh
     if [ "$have_pytest" = 1 ]; then

@@ -18,6 +18,7 @@ when complete, so an interrupted run resumes at the first missing trip.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -78,3 +79,25 @@ def segment_trip(store: WorldStore, trip: Trip, seg_cfg: SegmenterConfig, recon_
 
 def read_segmentation(trip_dir: Path, frame_token: str, camera: str) -> np.ndarray:
     return read_image(Path(trip_dir) / camera / f"{frame_token}.png", rgb=False)
+
+
+def _segment_one(args: tuple) -> str:
+    root, location, token, seg_cfg, recon_cfg, data_root = args
+    store = WorldStore.open(root)
+    return str(segment_trip(store, store.trip(location, token), seg_cfg, recon_cfg, data_root))
+
+
+def segment_trips(store: WorldStore, trips: Sequence[Trip], seg_cfg: SegmenterConfig, recon_cfg: ReconConfig, data_root,
+                  processes: int = 1) -> list[Path]:  # fmt: skip
+    """segment_trip for every trip, `processes` of them at a time (spawned workers reopen the world store).
+
+    The segmenter runs on the CPU one image after another; a world of ~80 trips is minutes on one
+    core, so a fresh GPU machine fills the cache with every core before labels and training need it.
+    """
+    if processes <= 1 or len(trips) <= 1:
+        return [segment_trip(store, t, seg_cfg, recon_cfg, data_root) for t in trips]
+    import multiprocessing  # noqa: PLC0415
+
+    jobs = [(str(store.root), t.location, t.token, seg_cfg, recon_cfg, str(data_root)) for t in trips]
+    with multiprocessing.get_context("spawn").Pool(min(processes, len(jobs))) as pool:
+        return [Path(p) for p in pool.map(_segment_one, jobs, chunksize=1)]
