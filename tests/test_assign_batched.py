@@ -18,6 +18,7 @@ from mapping.model.view_transform import DepthBins
 from mapping.train import assign_solver as lp
 from mapping.train.assign import AssignConfig, SolveStatus, assign, assign_batch
 from mapping.train.costs import AssignmentProblem, CostConfig, build_problem, build_problems
+from mapping.train.masked_o2o import fold, labels_touching_border, unfold
 from mapping.train.matching import HungarianAssigner, MaskAwareAssigner, hungarian_match
 
 L = 20
@@ -65,6 +66,11 @@ def _case(rng, layers=2, b=3, q=12, sizes=(7, 0, 11)):
 class _Batch:  # the part of a Batch the assigners read
     def __init__(self, labels, masks):
         self._labels, self.bev_mask, self.size = labels, masks, len(labels)
+        g = max(len(c) for c, _ in labels)  # padded as collate pads: classes -1 after each sample's labels
+        self.label_classes = torch.full((len(labels), g), -1, dtype=torch.long)
+        self.label_points = torch.zeros(len(labels), g, L, 2)
+        for b, (c, pts) in enumerate(labels):
+            self.label_classes[b, : len(c)], self.label_points[b, : len(c)] = c, pts
 
     def labels(self, b):
         return self._labels[b]
@@ -120,23 +126,34 @@ def test_build_problems_equals_build_problem_per_problem(device, rng):
         assert plain[k].sub_owner.size == 0
 
 
-def test_mask_aware_assigner_equals_per_sample_reference(rng):
-    cfg = AssignConfig(cost=COST, num_threads=1)
+@pytest.mark.parametrize("single_piece", [False, True])
+def test_mask_aware_assigner_equals_per_sample_reference(rng, single_piece):
+    cfg = AssignConfig(cost=COST, num_threads=1, single_piece_o2m=single_piece)
+    pieces = 0
     for _ in range(2):
         logits, points, labels, masks = _case(rng)
-        matchings = MaskAwareAssigner(cfg)(_outputs(logits, points), _Batch(labels, masks))
+        batch = _Batch(labels, masks)
+        matchings = MaskAwareAssigner(cfg)(_outputs(logits, points), batch)
+        touches = labels_touching_border(batch.label_points, batch.label_classes, masks).numpy()
         statuses = set()
         for layer in range(logits.shape[0]):
             for s in range(logits.shape[1]):
                 split = _split_one(points[layer, s], logits[layer, s], masks[s])
                 problem = build_problem(logits[layer, s], points[layer, s], *labels[s], split, cfg.cost)
-                ref = assign(problem, cfg)
+                if single_piece:  # the paper's |S| = |J| = 1 matches: fold, solve, unfold (mapping.train.masked_o2o)
+                    folded, swapped = fold(problem, touches[s][: problem.num_labels], ~split.uncut.numpy())
+                    ref = unfold(assign(folded, cfg), swapped)
+                    pieces += sum(len(g) == 1 and o < 0 for g, o in zip(ref.o2m, ref.o2o))
+                else:
+                    ref = assign(problem, cfg)
                 got = matchings[layer][s]
                 assert got.result.cost == pytest.approx(ref.cost, abs=1e-3)  # see _assert_same_problem
                 assert got.result.status == ref.status and len(got.result.unassigned) == len(ref.unassigned)
                 assert np.array_equal(got.fully_masked, split.num_pieces.numpy() == 0)
+                assert [len(g) for g in got.result.o2m] == [len(g) for g in ref.o2m]
                 statuses.add(ref.status)
         assert SolveStatus.EMPTY in statuses and len(statuses) >= 2
+    assert (pieces > 0) == single_piece  # the case has single-piece matches, and only with the switch on
 
 
 def test_hungarian_assigner_equals_per_sample_matching(rng):

@@ -19,7 +19,7 @@ from mapping.report.collect import read_train_result
 from mapping.report.config import Claim, CurveConfig, ReportConfig, Row, RunSpec
 from mapping.report.runs import Outcome, execute, plan
 from mapping.report.stats import mean_std, paired, t_quantile
-from mapping.report.summaries import write_summary
+from mapping.report.summaries import read_result, write_summary
 from mapping.train.run_report import RunReport
 from tests.test_report import _row, fake_label_run
 
@@ -135,9 +135,11 @@ def test_summaries_stand_in_for_run_folders(tmp_path):
     planned = plan(cfg, tmp_path / "runs", repo=tmp_path)
     _finish(planned, VALUES)
     summary = write_summary(planned["gt_s0"].folder, "train", planned["gt_s0"].summary, "/tmp/d", tmp_path)
-    saved = json.loads((summary / "report.json").read_text())
+    assert not (summary / "report.json").exists() and (summary / "report.json.gz").is_file()  # gzipped: it travels
+    saved = read_result(summary, "report.json")
     assert saved["config"]["data_root"] == "<data_root>" and saved["config"]["train"]["log_dir"] == "<data_root>/report/x"
-    assert "\n" not in (summary / "report.json").read_text().rstrip("\n")  # compact
+    again = write_summary(planned["gt_s0"].folder, "train", tmp_path / "again", "/tmp/d", tmp_path)
+    assert (again / "report.json.gz").read_bytes() == (summary / "report.json.gz").read_bytes()  # reproducible bytes
     back = read_train_result(summary)
     assert back.seed == 0 and back.full.mean == pytest.approx(np.mean(VALUES["gt"][0]), abs=1e-5)
     # the run folder is gone (another machine): the summary makes it finished, and its dependants are told why
@@ -226,3 +228,39 @@ def test_length_stats_measure_predicted_against_gt_and_labels():
     assert b.gt_m == pytest.approx(5.0) and b.label_m == pytest.approx(4.0) and b.gt_observed_m is None
     assert b.predicted_per_gt == pytest.approx(0.5) and s.of("divider").predicted_m == 0.0
     assert type(s).from_json(json.loads(json.dumps(s.to_json()))) == s
+
+
+def _preset(name: str, *extra: str) -> ReportConfig:
+    from hydra import compose, initialize_config_dir  # noqa: PLC0415
+
+    from mapping.configs import register_configs, to_dataclass  # noqa: PLC0415
+    from tests.test_report import CONF  # noqa: PLC0415
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return to_dataclass(compose("config", [f"+report={name}", "data_root=/data", *extra])["report"], ReportConfig)
+
+
+def test_bench_presets_plan_the_issue_20_report(tmp_path):
+    bench = _preset("bench_gpu")
+    planned = plan(bench, tmp_path, repo=tmp_path)
+    order = list(planned)
+    assert order[:2] == ["labels_single", "labels_multi"] and planned["labels_single"].shards == 4
+    assert order[2:7] == ["gt_s0", "naive_single_s0", "singletrip_s0", "naive_multi_s0", "multitrip_s0"]  # Tab. 2 first
+    tab2 = {"gt", "naive_single", "singletrip", "naive_multi", "multitrip"}
+    last_tab2 = max(order.index(i) for i, r in planned.items() if r.base in tab2)
+    assert all(order.index(i) > last_tab2 for i, r in planned.items() if r.base.startswith(("ablation", "bdry", "semisup")))
+    for row in (*bench.tab2, *bench.tab3, *bench.tab_boundary):
+        assert len([r for r in planned.values() if r.base == row.run]) == 3  # every row: 3 seeds
+    assert {r.seed for r in planned.values() if r.base.startswith("semisup")} == {0, 1}  # Fig. 7: 2 seeds
+    assert planned["naive_single_s0"].deps == ("labels_single",) and planned["gt_s0"].deps == ()
+    assert "train.init_from={run:multitrip_s1}/checkpoints/last.pt" in planned["semisup_f0.05_s1"].overrides
+    assert "train.epochs=600" in planned["gt_f0.05_s0"].overrides  # equal steps at 5 %
+    with pytest.raises(ValueError, match="report.label_variant: preset 'bench_gpu_realistic' needs"):
+        plan(_preset("bench_gpu_realistic"), tmp_path)
+    real = plan(_preset("bench_gpu_realistic", "report.label_variant=['segmenter.strength=0.7']"), tmp_path, repo=tmp_path)
+    assert "bdry_no_dice_s0" not in real and "semisup_f0.1_s0" not in real
+    # GT runs never see labels: the same folder names (so the same committed summaries) as bench_gpu's
+    assert real["gt_s1"].folder.name == planned["gt_s1"].folder.name and real["gt_s1"].summary == planned["gt_s1"].summary
+    for i in ("labels_multi", "naive_multi_s0", "singletrip_s2"):
+        assert real[i].overrides[-1] == "segmenter.strength=0.7" and real[i].folder.name != planned[i].folder.name

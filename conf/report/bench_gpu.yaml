@@ -26,7 +26,7 @@
 #   single trains on 16.5 % of the keyframes (tau_m 0.5), naive / PMT multi on 75 % (coverage estimate);
 #   Fig. 7 runs ~ a GT run (equal steps), equal-steps controls add the pre-training's steps (~440 s).
 # Sum of estimates / 4 side by side: Tab. 2 (15 runs) ~15 min, Tab. 3's other rows (9) ~11 min, the
-# boundary rows (12) ~15 min, Fig. 7 (28) ~37 min, the labels ~16 min: ~95 min of GPU time plus ~4 min a
+# boundary rows (15) ~19 min, Fig. 7 (28) ~37 min, the labels ~16 min: ~100 min of GPU time plus ~4 min a
 # fresh machine, i.e. 4-5 stretches of ~30 min (report=bench_gpu_realistic: ~2 more). Order (tiers): the
 # label runs, Tab. 2's rows seed by seed (every row's seed 0, then 1, then 2), Tab. 3, boundaries, Fig. 7.
 defaults:
@@ -39,7 +39,25 @@ summaries_dir: docs/results/bench_gpu/runs  # committed; shared with report=benc
 run_missing: false  # rebuild from what exists; the GPU phase runs with report.run_missing=true and a deadline
 parallel: 4  # training runs side by side on the one GPU (16 host cores: 4 x (1 + 3 loader workers))
 seeds: [0, 1, 2]
-resume_hint: "on a GPU machine `bash scripts/gpu_session.sh report` (carry .bench/, the last job's archives; docs/results/bench_gpu/README.md, How to run)"
+resume_hint: "on a GPU machine `bash scripts/gpu_session.sh report` (carry .bench/, the last job's archives; How to run, above)"
+intro: |
+  The paper's claims at benchmark scale (issue 20): world=bench (24 train / 4 geographically disjoint val
+  locations, 84 trips of 10 s, 1764 keyframes; coverage designed and checked on the CPU: coverage.md),
+  pseudo-labels with the reference reconstruction, the tiny model with the pilot's recipe (batch 16,
+  lr 3e-3, 30 epochs), 3 seeds for every Tab. 2 / Tab. 3 / boundary row and 2 for Fig. 7. The plan, with
+  each phase's estimated GPU time: conf/report/bench_gpu.yaml.
+
+  **How to run** (the lead's GPU sessions; a job is at most ~9 min, a machine is lost after 30 s idle):
+  1. `bash scripts/gpu_session.sh report_warp` carrying `.gpu/` (warp bundle + setup.sh) only: unpacks warp.
+  2. `bash scripts/gpu_session.sh report` carrying `.gpu_extras/` (extras bundle + setup.sh) and `.bench/`
+     (the files the last job returned, if any): prepares the machine (world, segmentations; ~2-3 min when
+     fresh), restores label stores and checkpoints from `.bench/`, runs the missing runs in plan order until
+     the job's deadline (BUDGET_S=540 s of wall clock), packs `$OUT`: `labels-*.tar.xz`, `runs-*.tar`,
+     `results.tgz`.
+  3. After each job: `tar xzf results.tgz` in the repository root (this folder and its `runs/` summaries),
+     commit them, and replace `.bench/` with the job's files. While the machine is warm, repeat step 2 (the
+     bundles are already unpacked there; carry `.bench/` anyway: a lost machine then resumes from it).
+  4. Any machine: `python scripts/report.py report=bench_gpu` rebuilds this page from the committed summaries.
 common:
   - world=bench
   - device=cuda
@@ -63,7 +81,9 @@ runs:
   ablation_tau30: {overrides: ["+exp=[demo,ablation/r2_tau30]"], after: [labels_single], estimate_s: 245, tier: 1}
   ablation_render_dir: {overrides: ["+exp=[demo,ablation/r3_render_dir]"], after: [labels_single], estimate_s: 320, tier: 1}
   ablation_pv_seg: {overrides: ["+exp=[demo,ablation/r4_pv_seg]"], after: [labels_single], estimate_s: 330, tier: 1}
-  # The boundary study (tier 2): multi-trip PseudoMapTrainer with one component changed each
+  # The boundary study (tier 2): multi-trip PseudoMapTrainer with one component changed each. bdry_former is
+  # the program before the single-piece fix (mapping.train.masked_o2o; docs/results/bench_gpu/boundaries.md)
+  bdry_former: {overrides: ["+exp=[demo,multitrip]", assign.single_piece_o2m=false], after: [labels_multi], estimate_s: 280, tier: 2}
   bdry_no_dice: {overrides: ["+exp=[demo,multitrip]", train.loss.dice_weight=0.0], after: [labels_multi], estimate_s: 260, tier: 2}
   bdry_dice5: {overrides: ["+exp=[demo,multitrip]", train.loss.dice_weight=5.0], after: [labels_multi], estimate_s: 280, tier: 2}
   bdry_no_pv: {overrides: ["+exp=[demo,multitrip]", train.loss.pv_weight=0.0], after: [labels_multi], estimate_s: 270, tier: 2}
@@ -89,6 +109,7 @@ tab3:
 tab_boundary:
   - {label: "Multi-trip: MapTRv2 (naive)", run: naive_multi}
   - {label: "Multi-trip: PseudoMapTrainer (Dice 15, PV 10, mask-aware)", run: multitrip}
+  - {label: "- single-piece one-to-many matches (the program before the fix)", run: bdry_former}
   - {label: "- rendered Dice loss (weight 0)", run: bdry_no_dice}
   - {label: "rendered Dice loss weight 5", run: bdry_dice5}
   - {label: "- PV segmentation loss (weight 0)", run: bdry_no_pv}
@@ -121,6 +142,7 @@ claims:
   - {label: "Mask-aware assignment & loss help (row 5 over 4)", run: singletrip, baseline: ablation_pv_seg, paper: "8.2 vs 6.4 (+1.8)"}
   - {label: "... most on boundaries (row 5 over 4, boundary AP)", run: singletrip, baseline: ablation_pv_seg, cls: boundary, paper: "8.3 vs 4.7 (+3.6)"}
   - {label: "Mask-aware multi-trip training keeps boundaries (boundary AP over naive)", run: multitrip, baseline: naive_multi, cls: boundary, paper: "17.4 vs 14.5 (+2.9)"}
+  - {label: "The single-piece fix helps boundaries (boundary AP over the former program)", run: multitrip, baseline: bdry_former, cls: boundary, paper: "- (this benchmark's fix)"}
   # Tab. 1 / Fig. 5 (label runs: deterministic, one number each)
   - {label: "Multi-trip labels beat single-trip ones on the full range", run: labels_multi, baseline: labels_single, paper: "10.3 vs 4.9 (+5.4)"}
   - {label: "... but not on the observed area", run: labels_single, baseline: labels_multi, metric: observed, paper: "18.8 vs 18.1 (+0.7)"}

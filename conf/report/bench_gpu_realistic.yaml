@@ -17,6 +17,10 @@ label_variant: []
 label_variant_required: true
 tab_boundary: []
 fig7: null
+intro: |
+  report=bench_gpu with realistic pseudo-labels (issue 17's segmenter: `report.label_variant`): Tab. 1, Fig. 5,
+  Tab. 2 and Tab. 3 over 3 seeds on world=bench; the GT rows are bench_gpu's runs (shared summaries). How to
+  run: as bench_gpu (docs/results/bench_gpu/README.md), with PRESET=bench_gpu_realistic.
 claims:
   - {label: "Multi-trip labels beat single-trip ones (naive MapTRv2)", run: naive_multi, baseline: naive_single, paper: "10.5 vs 6.7 (+3.8)"}
   - {label: "PseudoMapTrainer improves on naive single-trip training", run: singletrip, baseline: naive_single, paper: "8.2 vs 6.7 (+1.5)"}
@@ -31,4 +35,4 @@ claims:
   - {label: "Multi-trip labels beat single-trip ones on the full range", run: labels_multi, baseline: labels_single, paper: "10.3 vs 4.9 (+5.4)"}
   - {label: "... but not on the observed area", run: labels_single, baseline: labels_multi, metric: observed, paper: "18.8 vs 18.1 (+0.7)"}
   - {label: "Multi-trip labels cover more of the range (mean m, train)", run: labels_multi, baseline: labels_single, cls: coverage, paper: "65.5 vs 40.0 %"}
-exclude: [bdry_no_dice, bdry_dice5, bdry_no_pv, bdry_hungarian]
+exclude: [bdry_former, bdry_no_dice, bdry_dice5, bdry_no_pv, bdry_hungarian]

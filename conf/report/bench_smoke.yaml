@@ -8,8 +8,7 @@ defaults:
   - _self_
 
 name: bench_smoke
-summaries_dir: ${data_root}/bench_smoke/summaries  # outside the repository (absolute)
-out_dir: ${data_root}/bench_smoke/report
+summaries_dir: docs/results/bench_smoke/runs  # ignored by git; travels with the working tree like bench_gpu's
 parallel: 2
 estimate_scale: 0.05  # bench_gpu's estimates are GPU minutes; here each run takes ~1 min
 seeds: [0, 1]
@@ -32,7 +31,7 @@ train_common:
 runs:
   labels_single: {shards: 2, estimate_s: 1}
   labels_multi: {shards: 2, estimate_s: 1}
-exclude: [bdry_dice5, bdry_no_pv, bdry_hungarian]
+exclude: [bdry_former, bdry_dice5, bdry_no_pv, bdry_hungarian]
 tab_boundary:
   - {label: "Multi-trip: MapTRv2 (naive)", run: naive_multi}
   - {label: "Multi-trip: PseudoMapTrainer", run: multitrip}

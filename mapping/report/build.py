@@ -29,7 +29,7 @@ from mapping.report.runs import (
     members, plan,
 )
 from mapping.report.stats import mean_std
-from mapping.report.summaries import summary_size, write_summary
+from mapping.report.summaries import read_run_record, summary_size, write_summary
 
 
 def _status(o: Outcome, run: PlannedRun | None = None) -> str:
@@ -61,6 +61,16 @@ def collect(planned: dict[str, PlannedRun], outcomes: dict[str, Outcome]) -> tup
     return results, status
 
 
+def _cards(planned: dict[str, PlannedRun], results: dict) -> str:
+    """' Machines: <card> (n runs), ...' from the finished runs' records (run.json's card)."""
+    counts: dict[str, int] = {}
+    for run_id in results:
+        card = read_run_record(planned[run_id].result_folder).get("card")
+        if card:
+            counts[card] = counts.get(card, 0) + 1
+    return (" Machines: " + ", ".join(f"{c} ({n} runs)" for c, n in sorted(counts.items())) + ".") if counts else ""
+
+
 def _link_folder(run: PlannedRun) -> Path:
     """What a row links to: the committed summary when there is one (run folders live outside the repository)."""
     return run.summary if run.summary is not None and run.summary.is_dir() else run.result_folder
@@ -76,7 +86,10 @@ def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: di
     md = [f"# Reproduction report `{cfg.name}`", "",
           f"{done} of {len(planned)} runs finished; built in {seconds / 60:.1f} min. AP in %, Chamfer AP at "
           "0.5 / 1.0 / 1.5 m (mapping.eval.chamfer_ap), on the synthetic world. Each row links to the run "
-          "folder it reads; the last section gives every run's command. Preset: `preset.yaml`.", ""]  # fmt: skip
+          "folder it reads; the last section gives every run's command. Preset: `preset.yaml`."
+          + _cards(planned, results), ""]  # fmt: skip
+    if cfg.intro:
+        md += [cfg.intro.strip(), ""]
     if cfg.tab1:
         md += ["## Tab. 1: pseudo-labels vs GT", "", tables.tab1(cfg.tab1, runs, cfg.tab1_split), ""]
     if cfg.tab2:

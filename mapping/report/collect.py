@@ -13,8 +13,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from mapping.data.io import DataError, read_json
+from mapping.data.io import DataError
 from mapping.eval.lengths import LengthStats
+from mapping.report.summaries import read_result
 from mapping.train.run_report import RunReport
 
 CLASSES = ("ped_crossing", "divider", "boundary")  # the paper's column order: ped., div., bdry.
@@ -83,7 +84,7 @@ def _scores(result) -> ApScores:
 
 def read_train_result(folder: str | Path) -> TrainResult:
     path = Path(folder) / "report.json"
-    d = read_json(path)
+    d = read_result(folder, "report.json")
     if isinstance(d, dict) and not d.get("evals"):
         raise DataError(f"{path}: the run has no validation result (no val split?)")
     rep = RunReport.from_json(d, str(path))
@@ -104,7 +105,7 @@ def read_train_result(folder: str | Path) -> TrainResult:
 def read_label_eval(folder: str | Path) -> LabelResult:
     """The label_eval.json scripts/make_pseudolabels.py writes into its run directory (fields: that script)."""
     path = Path(folder) / "label_eval.json"
-    d = read_json(path)
+    d = read_result(folder, "label_eval.json")
     if d.get("version") != 1:
         raise DataError(f"{path}: unsupported label_eval version {d.get('version')!r}")
     try:

@@ -175,6 +175,7 @@ class ReportConfig:
     deadline_s: int = 0
     estimate_scale: float = 1.0
     resume_hint: str = ""  # how to finish the missing runs (e.g. a gpu_session.sh phase), printed with each
+    intro: str = ""  # markdown the report's README starts with (what the preset is, how to run it)
     # overrides of the label runs and of every run that depends on one (trained on its labels, or on a model
     # trained on them): a label condition of a preset that composes another (e.g. the realistic segmenter of
     # issue #17), leaving the runs that never see labels (GT) with the other preset's folders and summaries.

@@ -23,7 +23,11 @@ repository, so that a run whose folder is gone (another machine) still counts as
 
 from __future__ import annotations
 
+import functools
+import os
+import platform
 import re
+import subprocess
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
@@ -33,6 +37,7 @@ from typing import Optional
 
 from mapping.data.io import atomic_write_json, config_hash, read_json
 from mapping.report.config import ReportConfig, RunSpec
+from mapping.report.summaries import has_result
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT_FILES = {"train": "scripts/train.py", "labels": "scripts/make_pseudolabels.py"}
@@ -67,7 +72,7 @@ class PlannedRun:
     @property
     def finished(self) -> bool:
         """Finished here or (summary) elsewhere."""
-        return self.local or (self.summary is not None and (self.summary / DONE_FILES[self.script]).is_file())
+        return self.local or (self.summary is not None and has_result(self.summary, DONE_FILES[self.script]))
 
     @property
     def result_folder(self) -> Path:
@@ -318,6 +323,20 @@ def worker_overrides(run: PlannedRun, planned: dict[str, PlannedRun]) -> list[st
     return [*resolve_overrides(run, planned), *folder]
 
 
+@functools.lru_cache(maxsize=1)
+def machine_card() -> str:
+    """The accelerator runs of this process land on (nvidia-smi's first GPU name), else the CPU: recorded per run."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                             text=True, timeout=20)  # fmt: skip
+        names = [n.strip() for n in out.stdout.splitlines() if n.strip()]
+        if out.returncode == 0 and names:
+            return names[0] + (f" (x{len(names)})" if len(names) > 1 else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
 def launch(run: PlannedRun, planned: dict[str, PlannedRun], timeout_s: float = 0, python: str = sys.executable) -> Outcome:
     """Run it in worker process(es) (mapping.report.worker; a label run as run.shards shards side by side) in
     the repository root; stdout + stderr to <folder>/run.log; record run.json. Past timeout_s: stopped, "timeout"."""
@@ -325,7 +344,7 @@ def launch(run: PlannedRun, planned: dict[str, PlannedRun], timeout_s: float = 0
 
     cmd = command(run, planned, python)
     run.folder.mkdir(parents=True, exist_ok=True)
-    record = {"id": run.id, "script": run.script, "overrides": list(run.overrides), "command": cmd}
+    record = {"id": run.id, "script": run.script, "overrides": list(run.overrides), "command": cmd, "card": machine_card()}
     atomic_write_json(run.folder / "run.json", {**record, "status": "running"})
     overrides = worker_overrides(run, planned)
     shards = [[]] if run.shards == 1 else [[f"labels.num_shards={run.shards}", f"labels.shard={k}"]

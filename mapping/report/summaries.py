@@ -1,12 +1,14 @@
 """Committed summaries of finished report runs: what a report spread over several machines is rebuilt from.
 
 For a run folder <runs_dir>/<preset>/<id>-<hash>, the summary folder <summaries_dir>/<id>-<hash>/
-holds, as compact JSON (floats to 6 significant digits, no indentation):
-- train runs: report.json, the run report (mapping.train.run_report.RunReport: counts, timings,
+holds compact JSON (floats to 6 significant digits, no indentation):
+- train runs: report.json.gz, the run report (mapping.train.run_report.RunReport: counts, timings,
   per-epoch losses, every validation's AP and length diagnostics, the resolved config);
-- label runs: label_eval.json with what the tables read (AP per split and area, each keyframe's
+- label runs: label_eval.json.gz with what the tables read (AP per split and area, each keyframe's
   split and coverage, the group timings), without the per-keyframe post-processing times;
-- run.json: the run's overrides, the equivalent command, status and seconds.
+- run.json: the run's overrides, the equivalent command, the card it ran on, status and seconds.
+The results are gzipped (`zcat` reads them): every committed byte travels with each GPU call's
+working tree, and beside the 59 MiB warp bundle only ~1.5 MiB are left (docs/design.md, Benchmark).
 Absolute paths are written relative to the data root (`<data_root>/...`) or the repository
 (`<repo>/...`), so a summary names no machine's folders. mapping.report.collect reads a summary
 like a run folder.
@@ -14,6 +16,7 @@ like a run folder.
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 from collections.abc import Mapping
@@ -48,8 +51,26 @@ def _compact(obj: Any, roots: Mapping[str, str]) -> Any:
 
 
 def _write(path: Path, obj: Any) -> None:
-    text = json.dumps(obj, separators=(",", ":"), allow_nan=True)
-    atomic_write_bytes(path, (text + "\n").encode())
+    data = (json.dumps(obj, separators=(",", ":"), allow_nan=True) + "\n").encode()
+    if path.suffix == ".gz":
+        data = gzip.compress(data, compresslevel=9, mtime=0)  # mtime 0: the same result, the same bytes
+    atomic_write_bytes(path, data)
+
+
+def read_result(folder: str | Path, name: str) -> Any:
+    """<folder>/<name> (a run folder's), else <folder>/<name>.gz (a summary's), parsed."""
+    path = Path(folder) / name
+    if path.is_file() or not path.with_name(name + ".gz").is_file():
+        return read_json(path)
+    gz = path.with_name(name + ".gz")
+    try:
+        return json.loads(gzip.decompress(gz.read_bytes()))
+    except (OSError, EOFError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataError(f"{gz}: not gzipped JSON ({e})") from e
+
+
+def has_result(folder: str | Path, name: str) -> bool:
+    return (Path(folder) / name).is_file() or (Path(folder) / f"{name}.gz").is_file()
 
 
 def _roots(data_root: str | None, repo: Path) -> dict[str, str]:
@@ -78,7 +99,7 @@ def write_summary(run_folder: str | Path, script: str, summary: str | Path, data
     if script == "labels":
         result = label_summary(result)
     roots = _roots(data_root, repo)
-    _write(summary / name, _compact(result, roots))
+    _write(summary / f"{name}.gz", _compact(result, roots))
     if (run_folder / "run.json").is_file():
         _write(summary / "run.json", _compact(read_json(run_folder / "run.json"), roots))
     return summary

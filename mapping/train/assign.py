@@ -66,6 +66,10 @@ class AssignConfig:
     deterministic_time_limit: float = 1.0  # CP-SAT deterministic seconds (reproducible)
     time_limit_s: float = 2.0  # CP-SAT wall-clock safety net
     num_threads: int = 4  # samples solved concurrently by assign_batch
+    # a prediction with one observed piece may take a label touching the observed border through that piece
+    # as a one-to-many match (the paper's |S| = |J| = 1; no point L1): mapping.train.masked_o2o. False: the
+    # former program, where such a prediction is matched whole and its point L1 shrinks it onto the piece
+    single_piece_o2m: bool = True
 
     def __post_init__(self) -> None:
         if not self.cost_scale > 0:

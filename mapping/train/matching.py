@@ -31,6 +31,7 @@ from mapping.geometry import split_by_mask
 from mapping.model.model import MapOutputs
 from mapping.train.assign import AssignConfig, AssignmentResult, SolveStatus, assign_batch
 from mapping.train.costs import CostConfig, build_problems, element_costs
+from mapping.train import masked_o2o
 from mapping.train.dataset import Batch
 
 
@@ -151,7 +152,16 @@ class MaskAwareAssigner:
         split = split_predictions(points.reshape(p * q, n, 2), logits.reshape(p * q, -1), batch.bev_mask, mask_index)
         subs = (split.points, split.source)
         problems = build_problems(logits, points, sample, classes, label_points, *subs, self.cfg.cost)
+        if self.cfg.single_piece_o2m:  # mapping.train.masked_o2o: one observed piece, one label, no point L1
+            touches = masked_o2o.labels_touching_border(batch.label_points, batch.label_classes, batch.bev_mask)
+            touches = touches.cpu().numpy()
+            cut = (~split.uncut).reshape(p, q).cpu().numpy()
+            folded = [masked_o2o.fold(prob, touches[b][: prob.num_labels], cut[k])
+                      for k, (prob, b) in enumerate(zip(problems, sample))]  # fmt: skip
+            problems = [f[0] for f in folded]
         results = assign_batch(problems, self.cfg, self.pool)
+        if self.cfg.single_piece_o2m:
+            results = [masked_o2o.unfold(r, f[1]) for r, f in zip(results, folded)]
         flat = [Matching(r, prob.subsegment_counts() == 0) for r, prob in zip(results, problems)]
         return _by_layer(flat, outputs.num_layers, batch.size)
 
