@@ -20,7 +20,8 @@ run() { local name=$1; shift; echo "=== $name: $*"; "$@" > "$OUT/$name.log" 2>&1
 # stores, checkpoints) + scripts/report.py with run_missing and a deadline (BUDGET_S of wall clock for the
 # whole job, PACK_S kept for packing) + pack ($OUT: labels-*.tar.xz, runs-*.tar, results.tgz). After each
 # job: unpack results.tgz in the repository root and commit docs/results/<preset>/ (summaries under runs/),
-# and put $OUT's files into .bench/ for the next job. DEVICE=cpu (and PRESET=bench_smoke) runs it on a CPU.
+# and put $OUT's files into .bench/ for the next job. DEVICE=cpu (and PRESET=bench_smoke) runs it on a CPU;
+# REPORT_OVERRIDES (e.g. "report.estimate_scale=1.5") go to every step.
 report_phase() {
   local t0 preset logs left rc
   t0=$(date +%s)
@@ -29,14 +30,15 @@ report_phase() {
   logs="$PMT_DATA_ROOT/phase_logs/$(date +%Y%m%d-%H%M%S)"
   mkdir -p "$logs"
   step() { local name=$1; shift; echo "=== $name: $*"; "$@" > "$logs/$name.log" 2>&1; rc=$?; tail -n 15 "$logs/$name.log"; echo "=== $name rc=$rc"; }
-  step prepare python scripts/report_session.py prepare "report=$preset"
-  [ "$rc" = 0 ] || { echo "prepare failed: see $logs/prepare.log"; cat "$logs/prepare.log" | tail -n 40; return 1; }
-  step unpack python scripts/report_session.py unpack --archives "${ARCHIVES:-.bench}" "report=$preset"
+  local over=("report=$preset" ${REPORT_OVERRIDES:-})  # REPORT_OVERRIDES: further report.* overrides of every step
+  step prepare python scripts/report_session.py prepare "${over[@]}"
+  [ "$rc" = 0 ] || { echo "prepare failed: see $logs/prepare.log"; tail -n 40 "$logs/prepare.log"; return 1; }
+  step unpack python scripts/report_session.py unpack --archives "${ARCHIVES:-.bench}" "${over[@]}"
   left=$(( ${BUDGET_S:-540} - ($(date +%s) - t0) - ${PACK_S:-60} ))
   echo "report runs get ${left} s"
-  step runs python scripts/report.py "report=$preset" report.run_missing=true "report.deadline_s=$left" ${REPORT_ARGS:-}
-  step pack python scripts/report_session.py pack --out "$OUT" --logs "$logs" "report=$preset"
-  python scripts/report_session.py status --claims "report=$preset"
+  step runs python scripts/report.py "${over[@]}" report.run_missing=true "report.deadline_s=$left"
+  step pack python scripts/report_session.py pack --out "$OUT" --logs "$logs" "${over[@]}"
+  python scripts/report_session.py status --claims "${over[@]}"
   cat "$logs/pack.log"
 }
 

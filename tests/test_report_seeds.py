@@ -264,3 +264,30 @@ def test_bench_presets_plan_the_issue_20_report(tmp_path):
     assert real["gt_s1"].folder.name == planned["gt_s1"].folder.name and real["gt_s1"].summary == planned["gt_s1"].summary
     for i in ("labels_multi", "naive_multi_s0", "singletrip_s2"):
         assert real[i].overrides[-1] == "segmenter.strength=0.7" and real[i].folder.name != planned[i].folder.name
+
+
+def test_runs_after_a_label_run_from_elsewhere_wait_for_its_store(tmp_path):
+    from mapping.report.build import missing_stores  # noqa: PLC0415
+
+    data = tmp_path / "data"
+    runs = {"lab": RunSpec("labels"), "pseudo": RunSpec("train", ("+exp=naive_multi",), after=("lab",))}
+    cfg = ReportConfig(name="w", runs=runs, common=(f"data_root={data}",), tab2=(Row("p", "pseudo"),),
+                       summaries_dir="summaries")  # fmt: skip
+    planned = plan(cfg, data / "report", repo=tmp_path)
+    store = data / "labels" / "world" / "multi_trip-x"
+    fake_label_run(planned["lab"].folder, {c: 0.1 for c in CLASSES}, {c: 0.2 for c in CLASSES}, {"k": ("val", 0.5)})
+    label_eval = json.loads((planned["lab"].folder / "label_eval.json").read_text())
+    (planned["lab"].folder / "label_eval.json").write_text(json.dumps({**label_eval, "store": str(store)}))
+    write_summary(planned["lab"].folder, "labels", planned["lab"].summary, str(data), tmp_path)
+    import shutil  # noqa: PLC0415
+
+    shutil.rmtree(planned["lab"].folder)  # another machine: the label run is a summary, its store not unpacked
+    assert read_result(planned["lab"].summary, "label_eval.json")["store"] == "<data_root>/labels/world/multi_trip-x"
+    gone = missing_stores(planned, str(data))
+    assert list(gone) == ["lab"] and "unpack its archive" in gone["lab"]
+    out = execute(planned, True, log=lambda s: None, launcher=lambda *a: Outcome(a[0].id, "ran"), unavailable=gone)
+    assert out["lab"].status == "finished" and out["pseudo"].status == "blocked"
+    assert "needs the output of lab" in out["pseudo"].message
+    store.mkdir(parents=True)
+    (store / "index.json").write_text("{}")  # the archive is back: the dependants may run
+    assert missing_stores(planned, str(data)) == {}

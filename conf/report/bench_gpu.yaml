@@ -23,7 +23,7 @@
 #   by group, so their estimate_s is the least useful time (120 s), not their length;
 # - training, 4 runs side by side (a run's estimate_s): GT 30 epochs ~180 s alone (the pilot's 40 in ~240 s),
 #   x1.4 side by side -> 250 s; mask-aware runs x1.5 (the tiny model's assignment is host work); naive
-#   single trains on 16.5 % of the keyframes (tau_m 0.5), naive / PMT multi on 75 % (coverage estimate);
+#   single trains on 17.5 % of the keyframes (tau_m 0.5), naive / PMT multi on 76 % (coverage estimate);
 #   Fig. 7 runs ~ a GT run (equal steps), equal-steps controls add the pre-training's steps (~440 s).
 # Sum of estimates / 4 side by side: Tab. 2 (15 runs) ~15 min, Tab. 3's other rows (9) ~11 min, the
 # boundary rows (15) ~19 min, Fig. 7 (28) ~37 min, the labels ~16 min: ~100 min of GPU time plus ~4 min a

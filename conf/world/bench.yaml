@@ -7,10 +7,10 @@
 #
 # Coverage (estimated from the trajectories alone with the reconstruction's 7 m L-inf corridor,
 # mapping.labels.coverage_estimate; on the default world that estimate matches the real label
-# coverage to 0.5 points: docs/results/bench_gpu/coverage.md):
-#   single-trip: mean 43.2 %, 97.7 % of the train keyframes >= 30 %, 16.5 % >= 50 % (249 samples for
+# coverage to 0.2-0.6 points per keyframe: docs/results/bench_gpu/coverage.md):
+#   single-trip: mean 43.4 %, 98.0 % of the train keyframes >= 30 %, 17.5 % >= 50 % (265 samples for
 #                the naive tau_m = 0.5 baseline; the default world has none)
-#   multi-trip:  mean 58.2 %, 99.8 % >= 30 %, 75.4 % >= 50 %    (paper, nuScenes: 40.0 % / 65.5 %)
+#   multi-trip:  mean 58.3 %, 99.8 % >= 30 %, 75.6 % >= 50 %    (paper, nuScenes: 40.0 % / 65.5 %)
 # The 10 s trips (60-90 m) pass their junction and turn at it two times in three (random successors),
 # so the other arm's corridor enters the range; a straight drive's 14 m corridor covers at most 47 %.
 #   python scripts/estimate_coverage.py world=bench

@@ -29,7 +29,7 @@ from mapping.report.runs import (
     members, plan,
 )
 from mapping.report.stats import mean_std
-from mapping.report.summaries import read_run_record, summary_size, write_summary
+from mapping.report.summaries import read_result, read_run_record, summary_size, write_summary
 
 
 def _status(o: Outcome, run: PlannedRun | None = None) -> str:
@@ -44,6 +44,12 @@ def _command_text(run: PlannedRun, planned: dict[str, PlannedRun]) -> str:
     except (ValueError, DataError, KeyError):  # a {store:ID} whose label run is not finished
         cmd = ["python", SCRIPT_FILES[run.script], *run.overrides, *run.folder_overrides()]
     return shlex.join(cmd)
+
+
+def _portable(cmd: str, cfg: ReportConfig) -> str:
+    """A command line with the data root as $PMT_DATA_ROOT (what the entry scripts read), not this machine's path."""
+    root = _data_root(cfg)
+    return cmd.replace(str(Path(root).absolute()), "$PMT_DATA_ROOT") if root else cmd
 
 
 def collect(planned: dict[str, PlannedRun], outcomes: dict[str, Outcome]) -> tuple[dict, dict]:
@@ -81,6 +87,8 @@ def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: di
     """README.md + figures + runs.json into out_dir from the runs' current state."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results, status = collect(planned, outcomes)
+    status = {i: _portable(v, cfg) for i, v in status.items()}
+    outcomes = {i: dataclasses.replace(o, message=_portable(o.message, cfg)) for i, o in outcomes.items()}
     runs = tables.Runs({i: _link_folder(r) for i, r in planned.items()}, status, results, out_dir, members(cfg))
     done = sum(1 for i in planned if i in results)
     md = [f"# Reproduction report `{cfg.name}`", "",
@@ -118,16 +126,17 @@ def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: di
                tables.tab_boundary(cfg.tab_boundary, runs), ""]  # fmt: skip
     if cfg.claims:
         md += ["## Claims", "", CLAIMS_RULE, "", tab_claims(cfg.claims, runs, cfg.tab1_split, cfg.fig5_split), ""]
-    commands = {i: _command_text(r, planned) for i, r in planned.items()}
+    commands = {i: _portable(_command_text(r, planned), cfg) for i, r in planned.items()}
     md += _missing_section(cfg, planned, outcomes, commands)
     md += ["## Runs", "", tables.tab_runs(planned, runs, commands), ""]
     atomic_write_bytes(out_dir / "README.md", "\n".join(md).encode())
     atomic_write_json(out_dir / "runs.json", {
-        i: {"script": r.script, "folder": str(r.folder), "status": status[i], "overrides": list(r.overrides),
-            "command": _command_text(r, planned), "seconds": outcomes[i].seconds}
+        i: {"script": r.script, "folder": _portable(str(r.folder), cfg), "status": status[i],
+            "overrides": [_portable(o, cfg) for o in r.overrides],
+            "command": commands[i], "seconds": outcomes[i].seconds}
         for i, r in planned.items()
     })  # fmt: skip
-    preset = OmegaConf.to_yaml(OmegaConf.structured(dataclasses.asdict(cfg)))
+    preset = _portable(OmegaConf.to_yaml(OmegaConf.structured(dataclasses.asdict(cfg))), cfg)
     atomic_write_bytes(out_dir / "preset.yaml", preset.encode())
     return out_dir / "README.md"
 
@@ -184,6 +193,20 @@ def _curve_section(cfg: ReportConfig, runs: tables.Runs, out_dir: Path) -> list[
             "![Fig. 7](fig7_semisup.png)", "", tables.tab_curve(points, curve.pretrain, runs, controls), ""]  # fmt: skip
 
 
+def missing_stores(planned: dict[str, PlannedRun], data_root: str | None) -> dict[str, str]:
+    """Label runs finished elsewhere (a summary) whose store is not under this data root: run id -> why.
+    Their dependants would each build the store again, side by side; they wait for its archive instead."""
+    out = {}
+    for run_id, run in planned.items():
+        if run.script != "labels" or run.local or not run.finished or data_root is None:
+            continue
+        store = str(read_result(run.result_folder, "label_eval.json").get("store", ""))
+        path = Path(store.replace("<data_root>", str(Path(data_root).absolute()), 1))
+        if not (path / "index.json").is_file():
+            out[run_id] = f"its label store {path.name} is not under {data_root}: unpack its archive (.bench/)"
+    return out
+
+
 def _data_root(cfg: ReportConfig) -> str | None:
     """The data_root= of the preset's common overrides (summaries write paths under it relative to it)."""
     roots = [o.split("=", 1)[1] for o in cfg.common if o.startswith("data_root=")]
@@ -205,7 +228,7 @@ def build_report(cfg: ReportConfig, runs_root: str | Path, out_dir: str | Path,
             write_summary(run.folder, run.script, run.summary, _data_root(cfg), Path(repo))
 
     outcomes = execute(planned, cfg.run_missing, cfg.timeout_s, log, cfg.parallel, deadline_s=cfg.deadline_s,
-                       on_finish=summarise)  # fmt: skip
+                       on_finish=summarise, unavailable=missing_stores(planned, _data_root(cfg)))  # fmt: skip
     path = write_report(cfg, planned, outcomes, Path(out_dir), time.perf_counter() - t0)
     bad = {i: o for i, o in outcomes.items() if o.status in NOT_AVAILABLE}
     for i, o in bad.items():

@@ -59,6 +59,7 @@ class PlannedRun:
     shards: int = 1
     estimate_s: float = 0.0
     summary: Optional[Path] = None  # <summaries_dir>/<folder name>: the committed summary of a finished run
+    referenced: tuple[str, ...] = ()  # deps named by {run:ID} / {store:ID}: their files must be on this machine
 
     @property
     def done_file(self) -> Path:
@@ -272,7 +273,8 @@ def plan(cfg: ReportConfig, runs_root: str | Path, repo: str | Path | None = Non
         folder = Path(spec.folder) if spec.folder else base / f"{run_id}-{digest}"
         planned[run_id] = PlannedRun(run_id, spec.script, overrides, folder, deps, spec_base, seed, spec.shards,
                                      spec.estimate_s * cfg.estimate_scale,
-                                     summaries / folder.name if summaries is not None else None)  # fmt: skip
+                                     summaries / folder.name if summaries is not None else None,
+                                     tuple(sorted({d for _, d in refs})))  # fmt: skip
     return planned
 
 
@@ -393,7 +395,7 @@ def _last_error(log_path: Path, tail_bytes: int = 65536) -> str:
 
 def execute(
     planned: dict[str, PlannedRun], run_missing: bool, timeout_s: int = 0, log=print, parallel: int = 1, launcher=launch,
-    deadline_s: float = 0.0, on_finish=None, clock=time.monotonic,
+    deadline_s: float = 0.0, on_finish=None, clock=time.monotonic, unavailable: dict[str, str] | None = None,
 ) -> dict[str, Outcome]:
     """Launch the unfinished runs (when run_missing); runs after a failed dependency are blocked.
 
@@ -406,9 +408,10 @@ def execute(
 
     With deadline_s (seconds from now): a run starts only if its estimate_s fits in the time left
     (else "deferred"), every launch is stopped at the deadline ("cut"), and runs waiting for a cut
-    or deferred run are deferred too. A run whose dependency finished elsewhere (a summary, no run
-    folder here) is blocked: it needs that run's files (checkpoints, stores). on_finish(run_id) is
-    called when a run has finished here.
+    or deferred run are deferred too. A run referring to a run that finished elsewhere (a summary, no
+    run folder here) is blocked: it needs that run's files (checkpoints); so is a run after a finished
+    run whose output is not here (`unavailable`: run id -> why, e.g. a label store not restored).
+    on_finish(run_id) is called when a run has finished here.
     """
     if parallel < 1:
         raise ValueError(f"report.parallel must be >= 1, got {parallel}")
@@ -439,7 +442,8 @@ def execute(
                     continue
                 bad = [d for d in run.deps if out[d].status in ("failed", "blocked", "missing")]
                 waiting = [d for d in run.deps if out[d].status in ("cut", "deferred")]
-                elsewhere = [d for d in run.deps if not planned[d].local and out[d].status == "finished"]
+                elsewhere = [d for d in run.referenced if not planned[d].local and out[d].status == "finished"]
+                missing_output = [f"{d} ({(unavailable or {})[d]})" for d in run.deps if d in (unavailable or {})]
                 if run.finished:
                     out[run_id] = Outcome(run_id, "finished")
                     if run.local and on_finish is not None:
@@ -448,6 +452,8 @@ def execute(
                     out[run_id] = Outcome(run_id, "blocked", message=f"needs {', '.join(bad)}")
                 elif waiting:
                     out[run_id] = Outcome(run_id, "deferred", message=f"waits for {', '.join(waiting)}")
+                elif missing_output:
+                    out[run_id] = Outcome(run_id, "blocked", message=f"needs the output of {', '.join(missing_output)}")
                 elif elsewhere:
                     out[run_id] = Outcome(run_id, "blocked", message=f"needs the run folder of {', '.join(elsewhere)} "
                                           "on this machine (finished elsewhere: restore its archive)")  # fmt: skip

@@ -237,7 +237,7 @@ def tab_runs(planned: Mapping[str, object], runs: Runs, commands: Mapping[str, s
     lines = ["| run | script | status | folder | command |", "|---|---|---|---|---|"]
     for run_id, run in planned.items():
         path = runs.folders[run_id]
-        folder = link(path, runs.out_dir, path.name) if path.is_dir() else f"{path} (not created)"
+        folder = link(path, runs.out_dir, path.name) if path.is_dir() else f"{path.name} (not here)"
         cmd = commands[run_id].replace("|", "\\|")
         lines.append(f"| {run_id} | {run.script} | {runs.status.get(run_id, '?')} | {folder} | `{cmd}` |")
     return "\n".join(lines)

@@ -70,7 +70,7 @@ def run_files(planned: Mapping[str, PlannedRun], data_root: str | Path) -> dict[
             return None  # a run folder outside the data root (an explicit report.runs.*.folder): not carried
 
     unfinished = [r for r in planned.values() if not r.finished]
-    needed = {d for r in unfinished for d in r.deps if planned[d].script == "train" and planned[d].local}
+    needed = {d for r in unfinished for d in r.referenced if planned[d].script == "train" and planned[d].local}
     for run_id in sorted(needed):
         run = planned[run_id]
         ckpt = run.folder / "checkpoints" / "last.pt"

@@ -1,0 +1,452 @@
+name: bench_gpu
+out_dir: null
+runs_dir: $PMT_DATA_ROOT/report
+run_missing: false
+timeout_s: 0
+parallel: 4
+common:
+- world=bench
+- device=cuda
+- recon=default
+- data_root=$PMT_DATA_ROOT
+train_common:
+- train.epochs=30
+- train.batch_size=16
+- train.checkpoint_every=5
+- data.num_workers=3
+labels_common: []
+runs:
+  labels_single:
+    script: labels
+    overrides: []
+    folder: null
+    seeds: null
+    shards: 4
+    estimate_s: 120.0
+    tier: 0
+    after: []
+  labels_multi:
+    script: labels
+    overrides:
+    - recon.multi_trip=true
+    folder: null
+    seeds: null
+    shards: 4
+    estimate_s: 120.0
+    tier: 0
+    after: []
+  gt:
+    script: train
+    overrides:
+    - +exp=[demo,gt]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 250.0
+    tier: 0
+    after: []
+  naive_single:
+    script: train
+    overrides:
+    - +exp=[demo,naive_single]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 60.0
+    tier: 0
+    after:
+    - labels_single
+  singletrip:
+    script: train
+    overrides:
+    - +exp=[demo,singletrip]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 370.0
+    tier: 0
+    after:
+    - labels_single
+  naive_multi:
+    script: train
+    overrides:
+    - +exp=[demo,naive_multi]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 190.0
+    tier: 0
+    after:
+    - labels_multi
+  multitrip:
+    script: train
+    overrides:
+    - +exp=[demo,multitrip]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 280.0
+    tier: 0
+    after:
+    - labels_multi
+  ablation_tau30:
+    script: train
+    overrides:
+    - +exp=[demo,ablation/r2_tau30]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 245.0
+    tier: 1
+    after:
+    - labels_single
+  ablation_render_dir:
+    script: train
+    overrides:
+    - +exp=[demo,ablation/r3_render_dir]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 320.0
+    tier: 1
+    after:
+    - labels_single
+  ablation_pv_seg:
+    script: train
+    overrides:
+    - +exp=[demo,ablation/r4_pv_seg]
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 330.0
+    tier: 1
+    after:
+    - labels_single
+  bdry_former:
+    script: train
+    overrides:
+    - +exp=[demo,multitrip]
+    - assign.single_piece_o2m=false
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 280.0
+    tier: 2
+    after:
+    - labels_multi
+  bdry_no_dice:
+    script: train
+    overrides:
+    - +exp=[demo,multitrip]
+    - train.loss.dice_weight=0.0
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 260.0
+    tier: 2
+    after:
+    - labels_multi
+  bdry_dice5:
+    script: train
+    overrides:
+    - +exp=[demo,multitrip]
+    - train.loss.dice_weight=5.0
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 280.0
+    tier: 2
+    after:
+    - labels_multi
+  bdry_no_pv:
+    script: train
+    overrides:
+    - +exp=[demo,multitrip]
+    - train.loss.pv_weight=0.0
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 270.0
+    tier: 2
+    after:
+    - labels_multi
+  bdry_hungarian:
+    script: train
+    overrides:
+    - +exp=[demo,multitrip]
+    - assign.mask_aware=false
+    folder: null
+    seeds: null
+    shards: 1
+    estimate_s: 230.0
+    tier: 2
+    after:
+    - labels_multi
+tab1:
+- label: Single-trip
+  run: labels_single
+  group: ''
+- label: Multi-trip
+  run: labels_multi
+  group: ''
+tab2:
+- label: 'Ground truth: MapTRv2'
+  run: gt
+  group: ''
+- label: 'Single-trip: MapTRv2'
+  run: naive_single
+  group: ''
+- label: 'Single-trip: MapTRv2 + PseudoMapTrainer'
+  run: singletrip
+  group: ''
+- label: 'Multi-trip: MapTRv2'
+  run: naive_multi
+  group: ''
+- label: 'Multi-trip: MapTRv2 + PseudoMapTrainer'
+  run: multitrip
+  group: ''
+tab3:
+- label: Baseline (MapTRv2, tau_m = 50 %)
+  run: naive_single
+  group: ''
+- label: + lower tau_m to 30 %
+  run: ablation_tau30
+  group: ''
+- label: + rendering & direction losses
+  run: ablation_render_dir
+  group: ''
+- label: + PV segmentation loss w/o projection
+  run: ablation_pv_seg
+  group: ''
+- label: + mask-aware assignment & loss
+  run: singletrip
+  group: ''
+tab_s1: []
+fig5:
+- label: Single-trip
+  run: labels_single
+  group: ''
+- label: Multi-trip
+  run: labels_multi
+  group: ''
+fig7:
+  fractions:
+  - 0.05
+  - 0.1
+  - 0.25
+  - 0.5
+  - 1.0
+  pretrain: multitrip
+  semisup:
+  - +exp=semisup
+  gt_only:
+  - +exp=gt_fraction
+  gt_full_run: gt
+  base_epochs: 30
+  scale_epochs: true
+  base_checkpoint_every: 5
+  equal_steps_control: true
+  seeds:
+  - 0
+  - 1
+  estimate_s: 250.0
+  control_estimate_s: 440.0
+  tier: 3
+tab_boundary:
+- label: 'Multi-trip: MapTRv2 (naive)'
+  run: naive_multi
+  group: ''
+- label: 'Multi-trip: PseudoMapTrainer (Dice 15, PV 10, mask-aware)'
+  run: multitrip
+  group: ''
+- label: '- single-piece one-to-many matches (the program before the fix)'
+  run: bdry_former
+  group: ''
+- label: '- rendered Dice loss (weight 0)'
+  run: bdry_no_dice
+  group: ''
+- label: rendered Dice loss weight 5
+  run: bdry_dice5
+  group: ''
+- label: '- PV segmentation loss (weight 0)'
+  run: bdry_no_pv
+  group: ''
+- label: '- mask-aware assignment (Hungarian; masked losses kept)'
+  run: bdry_hungarian
+  group: ''
+claims:
+- label: Multi-trip labels beat single-trip ones (naive MapTRv2)
+  run: naive_multi
+  baseline: naive_single
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 10.5 vs 6.7 (+3.8)
+- label: PseudoMapTrainer improves on naive single-trip training
+  run: singletrip
+  baseline: naive_single
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 8.2 vs 6.7 (+1.5)
+- label: PseudoMapTrainer improves on naive multi-trip training
+  run: multitrip
+  baseline: naive_multi
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 13.2 vs 10.5 (+2.7)
+- label: 'PseudoMapTrainer: multi-trip beats single-trip'
+  run: multitrip
+  baseline: singletrip
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 13.2 vs 8.2 (+5.0)
+- label: GT training stays ahead of pseudo-labels
+  run: gt
+  baseline: multitrip
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 25.4 vs 13.2 (+12.2)
+- label: GT row reaches 60 % (issue 20's bar, not the paper's)
+  run: gt
+  baseline: null
+  threshold: 0.6
+  metric: full
+  cls: mean
+  paper: '-'
+- label: Naive training suffers from tau_m 30 % (row 1 over row 2)
+  run: naive_single
+  baseline: ablation_tau30
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 6.7 vs 5.3 (+1.4)
+- label: Rendering & direction losses help (row 3 over 2)
+  run: ablation_render_dir
+  baseline: ablation_tau30
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 6.1 vs 5.3 (+0.8)
+- label: PV segmentation w/o projection helps (row 4 over 3)
+  run: ablation_pv_seg
+  baseline: ablation_render_dir
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 6.4 vs 6.1 (+0.3)
+- label: Mask-aware assignment & loss help (row 5 over 4)
+  run: singletrip
+  baseline: ablation_pv_seg
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 8.2 vs 6.4 (+1.8)
+- label: '... most on boundaries (row 5 over 4, boundary AP)'
+  run: singletrip
+  baseline: ablation_pv_seg
+  threshold: null
+  metric: full
+  cls: boundary
+  paper: 8.3 vs 4.7 (+3.6)
+- label: Mask-aware multi-trip training keeps boundaries (boundary AP over naive)
+  run: multitrip
+  baseline: naive_multi
+  threshold: null
+  metric: full
+  cls: boundary
+  paper: 17.4 vs 14.5 (+2.9)
+- label: The single-piece fix helps boundaries (boundary AP over the former program)
+  run: multitrip
+  baseline: bdry_former
+  threshold: null
+  metric: full
+  cls: boundary
+  paper: '- (this benchmark''s fix)'
+- label: Multi-trip labels beat single-trip ones on the full range
+  run: labels_multi
+  baseline: labels_single
+  threshold: null
+  metric: full
+  cls: mean
+  paper: 10.3 vs 4.9 (+5.4)
+- label: '... but not on the observed area'
+  run: labels_single
+  baseline: labels_multi
+  threshold: null
+  metric: observed
+  cls: mean
+  paper: 18.8 vs 18.1 (+0.7)
+- label: Multi-trip labels cover more of the range (mean m, train)
+  run: labels_multi
+  baseline: labels_single
+  threshold: null
+  metric: full
+  cls: coverage
+  paper: 65.5 vs 40.0 %
+- label: Pre-training helps at 5 % GT
+  run: semisup_f0.05
+  baseline: gt_f0.05
+  threshold: null
+  metric: full
+  cls: mean
+  paper: gain (figure)
+- label: '... beyond the equal-total-steps control at 5 %'
+  run: semisup_f0.05
+  baseline: gt_steps_f0.05
+  threshold: null
+  metric: full
+  cls: mean
+  paper: '-'
+- label: '... beyond the equal-total-steps control at 10 %'
+  run: semisup_f0.1
+  baseline: gt_steps_f0.1
+  threshold: null
+  metric: full
+  cls: mean
+  paper: '-'
+- label: '... beyond the equal-total-steps control at 100 %'
+  run: semisup_f1
+  baseline: gt_steps_f1
+  threshold: null
+  metric: full
+  cls: mean
+  paper: gain (figure)
+seeds:
+- 0
+- 1
+- 2
+summaries_dir: docs/results/bench_gpu/runs
+deadline_s: 0
+estimate_scale: 1.0
+resume_hint: on a GPU machine `bash scripts/gpu_session.sh report` (carry .bench/,
+  the last job's archives; How to run, above)
+intro: "The paper's claims at benchmark scale (issue 20): world=bench (24 train /\
+  \ 4 geographically disjoint val\nlocations, 84 trips of 10 s, 1764 keyframes; coverage\
+  \ designed and checked on the CPU: coverage.md),\npseudo-labels with the reference\
+  \ reconstruction, the tiny model with the pilot's recipe (batch 16,\nlr 3e-3, 30\
+  \ epochs), 3 seeds for every Tab. 2 / Tab. 3 / boundary row and 2 for Fig. 7. The\
+  \ plan, with\neach phase's estimated GPU time: conf/report/bench_gpu.yaml.\n\n**How\
+  \ to run** (the lead's GPU sessions; a job is at most ~9 min, a machine is lost\
+  \ after 30 s idle):\n1. `bash scripts/gpu_session.sh report_warp` carrying `.gpu/`\
+  \ (warp bundle + setup.sh) only: unpacks warp.\n2. `bash scripts/gpu_session.sh\
+  \ report` carrying `.gpu_extras/` (extras bundle + setup.sh) and `.bench/`\n   (the\
+  \ files the last job returned, if any): prepares the machine (world, segmentations;\
+  \ ~2-3 min when\n   fresh), restores label stores and checkpoints from `.bench/`,\
+  \ runs the missing runs in plan order until\n   the job's deadline (BUDGET_S=540\
+  \ s of wall clock), packs `$OUT`: `labels-*.tar.xz`, `runs-*.tar`,\n   `results.tgz`.\n\
+  3. After each job: `tar xzf results.tgz` in the repository root (this folder and\
+  \ its `runs/` summaries),\n   commit them, and replace `.bench/` with the job's\
+  \ files. While the machine is warm, repeat step 2 (the\n   bundles are already unpacked\
+  \ there; carry `.bench/` anyway: a lost machine then resumes from it).\n4. Any machine:\
+  \ `python scripts/report.py report=bench_gpu` rebuilds this page from the committed\
+  \ summaries.\n"
+label_variant: []
+label_variant_required: false
+exclude: []
+tab1_split: val
+tab_s1_split: val
+fig5_split: train
