@@ -49,7 +49,7 @@ def prepare(report, processes: int) -> None:
     from mapping.labels.segment_cache import segment_trips  # noqa: PLC0415
     from mapping.run_config import compose_run  # noqa: PLC0415
 
-    run = compose_run([*report.common, *report.labels_common])
+    run = compose_run([*report.common, *report.labels_common, *report.label_variant])  # what the label runs see
     t0 = time.perf_counter()
     store = open_source(run.source, run.data_root, world=run.world, nuscenes=run.nuscenes, device=run.device)
     t1 = time.perf_counter()

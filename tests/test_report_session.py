@@ -31,12 +31,12 @@ def _job(tmp: Path, machine: str, out: str, archives: str, budget: int) -> str:
 
 @pytest.mark.slow
 def test_bench_sequence_resumes_across_jobs_and_machines(tmp_path):
-    first = _job(tmp_path, "machine_a", "out1", "none", budget=420)  # labels, then the deadline cuts the rest
+    first = _job(tmp_path, "machine_a", "out1", "none", budget=600)  # the labels, then the deadline defers the rest
     files = sorted(p.name for p in (tmp_path / "out1").iterdir())
     assert "results.tgz" in files and sum(f.startswith("labels-") for f in files) == 2, first[-2000:]
     assert len(files) <= 8
     # machine A is lost: machine B starts from the archives and the committed summaries alone
-    second = _job(tmp_path, "machine_b", "out2", "out1", budget=3600)
+    second = _job(tmp_path, "machine_b", "out2", "out1", budget=5400)
     assert "stores / files from" in second and "[unpack] 0 " not in second
     readme = (tmp_path / "repo" / "report" / "README.md").read_text()
     runs = json.loads((tmp_path / "repo" / "report" / "runs.json").read_text())

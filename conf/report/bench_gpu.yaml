@@ -45,7 +45,8 @@ intro: |
   locations, 84 trips of 10 s, 1764 keyframes; coverage designed and checked on the CPU: coverage.md),
   pseudo-labels with the reference reconstruction, the tiny model with the pilot's recipe (batch 16,
   lr 3e-3, 30 epochs), 3 seeds for every Tab. 2 / Tab. 3 / boundary row and 2 for Fig. 7. The plan, with
-  each phase's estimated GPU time: conf/report/bench_gpu.yaml.
+  each phase's estimated GPU time: conf/report/bench_gpu.yaml. The boundary study's CPU evidence (what each
+  recipe does to a perfect model, the fixed single-piece match): boundaries.md.
 
   **How to run** (the lead's GPU sessions; a job is at most ~9 min, a machine is lost after 30 s idle):
   1. `bash scripts/gpu_session.sh report_warp` carrying `.gpu/` (warp bundle + setup.sh) only: unpacks warp.
