@@ -15,9 +15,10 @@ run() { local name=$1; shift; echo "=== $name: $*"; "$@" > "$OUT/$name.log" 2>&1
 # A job returns <= 8 files, so phase logs go into results.tgz, not $OUT. Sequence on a fresh machine:
 #   1. report_warp  with .gpu/ (warp bundle + setup.sh; nothing else fits beside it): unpacks warp
 #   2. report       with .gpu_extras/ (extras bundle + setup.sh) and .bench/ (the last job's files, if any)
-#   3. report       again while the machine is warm (carry .bench/ anyway: a lost machine then resumes)
-# `report` = prepare (simulate the world, segment every trip: skipped when present) + unpack .bench/ (label
-# stores, checkpoints) + scripts/report.py with run_missing and a deadline (BUDGET_S of wall clock for the
+#   3. report       again while the machine is warm, carrying nothing (its /tmp/site and /tmp/d are there;
+#                   a lost machine starts again at 1). Calls, sizes and GPU minutes: conf/report/bench_gpu.yaml
+# `report` = prepare (simulate the world; segment every trip once a label run is next: both skipped when
+# present) + unpack .bench/ (label stores, checkpoints) + scripts/report.py with run_missing and a deadline (BUDGET_S of wall clock for the
 # whole job, PACK_S kept for packing) + pack ($OUT: labels-*.tar.xz, runs-*.tar, results.tgz). After each
 # job: unpack results.tgz in the repository root and commit docs/results/<preset>/ (summaries under runs/),
 # and put $OUT's files into .bench/ for the next job. DEVICE=cpu (and PRESET=bench_smoke) runs it on a CPU;

@@ -8,10 +8,11 @@
 Overrides after the action compose the report app (scripts/report.py's: report=<preset>, data_root,
 report.*). `prepare` builds what every run of the preset shares, with all cores: the world (simulated
 on the preset's device) and the segmentation cache of every trip (mapping.labels.segment_cache.
-segment_trips; the synthetic segmenter is a CPU step of ~0.1 s an image). `pack` writes the label
+segment_trips; the synthetic segmenter is a CPU step of ~0.1 s an image), the latter only when the
+first unfinished run needs labels (--segment auto: a fresh machine's first job trains the GT rows). `pack` writes the label
 stores and the checkpoints unfinished runs need (mapping.report.transfer), plus results.tgz: the
 report's folder (README, figures, runs.json) and the committed run summaries, to be unpacked into the
-repository and committed. scripts/gpu_session.sh's `report` phase runs prepare, unpack, the report
+repository and committed (the job's logs land in .bench_logs/, ignored). scripts/gpu_session.sh's `report` phase runs prepare, unpack, the report
 within its deadline and pack.
 """
 
@@ -26,6 +27,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_FILES = 8  # files a GPU job may return
+LOGS_DIR = ".bench_logs"  # results.tgz's logs, unpacked in the repository root: ignored by git, not carried
 
 
 def load(overrides: list[str]):
@@ -44,7 +46,16 @@ def load(overrides: list[str]):
     return to_dataclass(cfg.report, ReportConfig), Path(cfg.data_root)
 
 
-def prepare(report, processes: int) -> None:
+def first_needs_labels(report) -> bool:
+    """Whether the plan's first unfinished run needs labels (mapping.report.runs.first_unfinished_needs_labels)."""
+    from mapping.report.runs import first_unfinished_needs_labels, plan  # noqa: PLC0415
+
+    return first_unfinished_needs_labels(plan(report, Path(report.runs_dir).absolute(), REPO))
+
+
+def prepare(report, processes: int, segment: str = "auto") -> None:
+    """The world, and (segment: always, or auto when the first unfinished run needs labels) the segmentation
+    cache. Skipped segmentations are not lost work: a label or training run segments the trips it reads."""
     from mapping.data.source import open_source  # noqa: PLC0415 (heavy: warp, simulator)
     from mapping.labels.segment_cache import segment_trips  # noqa: PLC0415
     from mapping.run_config import compose_run  # noqa: PLC0415
@@ -54,10 +65,13 @@ def prepare(report, processes: int) -> None:
     store = open_source(run.source, run.data_root, world=run.world, nuscenes=run.nuscenes, device=run.device)
     t1 = time.perf_counter()
     trips = store.trips()
-    segment_trips(store, trips, run.segmenter, run.recon, run.data_root, processes)
-    t2 = time.perf_counter()
-    print(f"[prepare] world {store.root} ({len(trips)} trips) in {t1 - t0:.0f} s; segmentations in {t2 - t1:.0f} s "
-          f"({processes} processes)")
+    if segment == "always" or (segment == "auto" and first_needs_labels(report)):
+        segment_trips(store, trips, run.segmenter, run.recon, run.data_root, processes)
+        done = f"segmentations in {time.perf_counter() - t1:.0f} s ({processes} processes)"
+    else:
+        done = "segmentations left for later (" + ("--segment never" if segment == "never" else
+                                                  "the next runs need no labels") + ")"  # fmt: skip
+    print(f"[prepare] world {store.root} ({len(trips)} trips) in {t1 - t0:.0f} s; {done}")
 
 
 def _arcname(folder: Path) -> str:
@@ -90,10 +104,10 @@ def pack(report, data_root: Path, out: Path, results: bool, logs: Path | None = 
                 if folder.is_dir():
                     tar.add(folder, arcname=_arcname(folder))
             if logs is not None and logs.is_dir():
-                tar.add(logs, arcname="logs")
+                tar.add(logs, arcname=LOGS_DIR)
             for run_id, run in planned.items():  # why a run is not finished: the end of its log
                 if not run.finished and (run.folder / "run.log").is_file():
-                    info = tarfile.TarInfo(f"logs/runs/{run_id}.log")
+                    info = tarfile.TarInfo(f"{LOGS_DIR}/runs/{run_id}.log")
                     data = _tail(run.folder / "run.log")
                     info.size = len(data)
                     tar.addfile(info, io.BytesIO(data))
@@ -129,12 +143,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-results", action="store_true", help="pack: leave results.tgz out")
     parser.add_argument("--logs", type=Path, help="pack: a folder of phase logs to put into results.tgz")
     parser.add_argument("--claims", action="store_true", help="status: print the report's claims table too")
+    parser.add_argument("--segment", choices=("auto", "always", "never"), default="auto",
+                        help="prepare: build the segmentation cache (auto: when the first unfinished run needs labels)")
     parser.add_argument("--processes", type=int, default=max(1, (os.cpu_count() or 2) - 2), help="prepare: workers")
     parser.add_argument("overrides", nargs="*", help="report app overrides (report=<preset>, data_root=..., ...)")
     args = parser.parse_intermixed_args(argv)
     report, data_root = load(args.overrides)
     if args.action == "prepare":
-        prepare(report, args.processes)
+        prepare(report, args.processes, args.segment)
     elif args.action == "unpack":
         from mapping.report.transfer import unpack  # noqa: PLC0415
 

@@ -17,7 +17,7 @@ from mapping.data.records import MapElement, VectorMap
 from mapping.report.build import write_report
 from mapping.report.collect import read_train_result
 from mapping.report.config import Claim, CurveConfig, ReportConfig, Row, RunSpec
-from mapping.report.runs import Outcome, execute, plan
+from mapping.report.runs import Outcome, execute, first_unfinished_needs_labels, plan
 from mapping.report.stats import mean_std, paired, t_quantile
 from mapping.report.summaries import read_result, write_summary
 from mapping.train.run_report import RunReport
@@ -245,8 +245,9 @@ def test_bench_presets_plan_the_issue_20_report(tmp_path):
     bench = _preset("bench_gpu")
     planned = plan(bench, tmp_path, repo=tmp_path)
     order = list(planned)
-    assert order[:2] == ["labels_single", "labels_multi"] and planned["labels_single"].shards == 4
-    assert order[2:7] == ["gt_s0", "naive_single_s0", "singletrip_s0", "naive_multi_s0", "multitrip_s0"]  # Tab. 2 first
+    assert order[:3] == ["gt_s0", "gt_s1", "gt_s2"]  # the GT row's seeds first: they need no labels
+    assert order[3:5] == ["labels_single", "labels_multi"] and planned["labels_single"].shards == 4
+    assert order[5:9] == ["naive_single_s0", "singletrip_s0", "naive_multi_s0", "multitrip_s0"]  # then Tab. 2
     tab2 = {"gt", "naive_single", "singletrip", "naive_multi", "multitrip"}
     last_tab2 = max(order.index(i) for i, r in planned.items() if r.base in tab2)
     assert all(order.index(i) > last_tab2 for i, r in planned.items() if r.base.startswith(("ablation", "bdry", "semisup")))
@@ -264,6 +265,37 @@ def test_bench_presets_plan_the_issue_20_report(tmp_path):
     assert real["gt_s1"].folder.name == planned["gt_s1"].folder.name and real["gt_s1"].summary == planned["gt_s1"].summary
     for i in ("labels_multi", "naive_multi_s0", "singletrip_s2"):
         assert real[i].overrides[-1] == "segmenter.strength=0.7" and real[i].folder.name != planned[i].folder.name
+
+
+def test_a_lower_tier_runs_before_the_label_runs_side_by_side(tmp_path):
+    runs = {**seeded_preset().runs, "gt": RunSpec("train", ("+exp=gt",), tier=-1),
+            "naive": RunSpec("train", ("+exp=naive_multi",), after=("lab",))}
+    planned = plan(seeded_preset(runs=runs, fig7=None), tmp_path / "runs", repo=tmp_path)
+    order = list(planned)
+    assert order[:4] == ["gt_s0", "gt_s1", "gt_s2", "lab"] and order[4:7] == ["naive_s0", "pmt_s0", "naive_s1"]
+    events: list[tuple[str, str]] = []
+
+    def launcher(run, planned, timeout_s):
+        events.append(("start", run.id))
+        time.sleep(0.05)
+        events.append(("end", run.id))
+        return Outcome(run.id, "ran", 0.05)
+
+    assert not first_unfinished_needs_labels(planned)  # a fresh machine's first job: no segmentations yet
+    for k in range(3):
+        fake_seeded_run(planned[f"gt_s{k}"].folder, k, 0.5, 0.5, 0.5)
+    assert first_unfinished_needs_labels(planned)  # next: the label run
+    fake_label_run(planned["lab"].folder, {c: 0.1 for c in CLASSES}, {c: 0.2 for c in CLASSES}, {"k": ("val", 0.5)})
+    assert first_unfinished_needs_labels(planned)  # next: naive_s0, trained on the label run's labels
+    for i in [i for i in planned if not planned[i].finished]:
+        fake_seeded_run(planned[i].folder, planned[i].seed or 0, 0.5, 0.5, 0.5)
+    assert not first_unfinished_needs_labels(planned)  # all finished
+    planned = plan(seeded_preset(runs=runs, fig7=None), tmp_path / "again", repo=tmp_path)
+    out = execute(planned, True, log=lambda s: None, parallel=3, launcher=launcher)
+    assert all(o.status == "ran" for o in out.values())
+    assert {r for _, r in events[:3]} == {"gt_s0", "gt_s1", "gt_s2"}  # the three seeds side by side
+    assert events.index(("start", "lab")) > max(events.index(("end", f"gt_s{k}")) for k in range(3))
+    assert events[events.index(("start", "lab")) + 1] == ("end", "lab")  # then the label run, alone
 
 
 def test_runs_after_a_label_run_from_elsewhere_wait_for_its_store(tmp_path):

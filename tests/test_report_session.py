@@ -31,10 +31,14 @@ def _job(tmp: Path, machine: str, out: str, archives: str, budget: int) -> str:
 
 @pytest.mark.slow
 def test_bench_sequence_resumes_across_jobs_and_machines(tmp_path):
-    first = _job(tmp_path, "machine_a", "out1", "none", budget=600)  # the labels, then the deadline defers the rest
+    first = _job(tmp_path, "machine_a", "out1", "none", budget=1200)  # GT, the labels, then the deadline cuts
     files = sorted(p.name for p in (tmp_path / "out1").iterdir())
     assert "results.tgz" in files and sum(f.startswith("labels-") for f in files) == 2, first[-2000:]
     assert len(files) <= 8
+    runs = json.loads((tmp_path / "repo" / "report" / "runs.json").read_text())
+    ran = {i for i, r in runs.items() if r["status"].startswith("ran")}
+    assert {"gt_s0", "gt_s1", "labels_single", "labels_multi"} <= ran, first[-2000:]  # a seeded GT row first
+    assert len(ran) < len(runs)  # the deadline left work for machine B
     # machine A is lost: machine B starts from the archives and the committed summaries alone
     second = _job(tmp_path, "machine_b", "out2", "out1", budget=5400)
     assert "stores / files from" in second and "[unpack] 0 " not in second
@@ -49,7 +53,8 @@ def test_bench_sequence_resumes_across_jobs_and_machines(tmp_path):
     # any machine rebuilds the report from the summaries (no run folder, no data)
     shutil.rmtree(tmp_path / "machine_b" / "report")
     with tarfile.open(tmp_path / "out2" / "results.tgz") as tar:
-        assert any(m.name.startswith("runs/") for m in tar.getmembers())
+        names = [m.name for m in tar.getmembers()]
+    assert any(n.startswith("runs/") for n in names) and any(n.startswith(".bench_logs/") for n in names)
     rebuild = subprocess.run(
         ["python", "scripts/report.py", "report=bench_smoke", f"data_root={tmp_path / 'machine_b'}",
          f"report.summaries_dir={tmp_path}/repo/runs", f"report.out_dir={tmp_path}/rebuilt"],

@@ -13,22 +13,26 @@
 # train.epochs=40 (the pilot's measured run) and re-plan: every run gets a new folder.
 # Runs write a checkpoint every 5 epochs (a cut run loses <= 5 epochs; epoch files stay 6 a run).
 #
-# GPU plan (estimates from measured numbers; the report prints each run's real minutes, and
-# report.estimate_scale rescales the estimates below once the first runs have shown them):
-# - a fresh machine: the warp call (bundle unpacking) ~1 min, then `prepare` ~2-3 min: simulation 82 s
-#   (the pilot on an H200) + the segmentation cache of 84 trips (~0.1 s an image on one core, 20 k images
-#   over 14 processes) + unpacking the last job's archives;
-# - labels_single 400 s (pilot: 80 of 84 groups in 380 s, 4 shard processes, one H200); labels_multi ~540 s
-#   (28 groups of 3 trips; the CPU's multi / single ratio on the default world is 1.36). Label runs resume
-#   by group, so their estimate_s is the least useful time (120 s), not their length;
-# - training, 4 runs side by side (a run's estimate_s): GT 30 epochs ~180 s alone (the pilot's 40 in ~240 s),
-#   x1.4 side by side -> 250 s; mask-aware runs x1.5 (the tiny model's assignment is host work); naive
-#   single trains on 17.5 % of the keyframes (tau_m 0.5), naive / PMT multi on 76 % (coverage estimate);
-#   Fig. 7 runs ~ a GT run (equal steps), equal-steps controls add the pre-training's steps (~440 s).
-# Sum of estimates / 4 side by side: Tab. 2 (15 runs) ~15 min, Tab. 3's other rows (9) ~11 min, the
-# boundary rows (15) ~19 min, Fig. 7 (28) ~37 min, the labels ~16 min: ~100 min of GPU time plus ~4 min a
-# fresh machine, i.e. 4-5 stretches of ~30 min (report=bench_gpu_realistic: ~2 more). Order (tiers): the
-# label runs, Tab. 2's rows seed by seed (every row's seed 0, then 1, then 2), Tab. 3, boundaries, Fig. 7.
+# GPU plan (estimates from measured numbers: the pilot of issue 20 on an H200 and RESULTS.md; the report
+# prints each run's real minutes, report.estimate_scale rescales the estimates below once runs have shown them;
+# an H100 is assumed no faster than the H200 the pilot ran on):
+# - fresh machine: the warp call (bundle unpacking) ~1 min, then `prepare`: simulation 82 s (pilot, H200; a
+#   fresh machine also compiles the warp kernels) and, once a label run is next, the segmentation cache of the
+#   84 trips (~20 k images at ~0.1 s an image on one core, 14 processes: ~2.5 min) + unpacking .bench/;
+# - GT row (tier -1, first): 3 seeds side by side, 30 epochs: ~180 s alone (the pilot's 40 in ~240 s with 12
+#   loader workers), ~250 s side by side: one report job after the warp call;
+# - labels_single ~400 s (pilot: 80 of 84 groups in 380 s, 4 shards, one H200); labels_multi ~540 s (28 groups
+#   of 3 trips; the CPU's multi / single ratio on the default world is 1.36). Label runs resume by group (a cut
+#   one loses no finished group), so their estimate_s is the least useful time (120 s), not their length;
+# - training, 4 runs side by side (a run's estimate_s): mask-aware runs x1.5 (the tiny model's assignment is
+#   host work); naive single trains on 17.5 % of the keyframes (tau_m 0.5), naive / PMT multi on 76 %
+#   (coverage estimate); Fig. 7 runs ~ a GT run (equal steps), equal-steps controls add the pre-training's
+#   steps (~440 s).
+# Sum of estimates / 4 side by side: GT ~4 min, the labels ~16 min, Tab. 2's other rows (12 runs) ~11 min,
+# Tab. 3's other rows (9) ~11 min, the boundary rows (15) ~19 min, Fig. 7 (28) ~37 min: ~100 min of GPU time
+# plus ~4-5 min a fresh machine, i.e. 4-5 sessions of ~30 min (report=bench_gpu_realistic: ~2 more).
+# Order: GT's 3 seeds, the label runs, Tab. 2's rows seed by seed (every row's seed 0, then 1, then 2), Tab. 3,
+# boundaries, Fig. 7. The exact GPU calls, their carried folders and sizes: `intro` below (the README's How to run).
 defaults:
   - report_schema
   - _self_
@@ -48,17 +52,34 @@ intro: |
   each phase's estimated GPU time: conf/report/bench_gpu.yaml. The boundary study's CPU evidence (what each
   recipe does to a perfect model, the fixed single-piece match): boundaries.md.
 
-  **How to run** (the lead's GPU sessions; a job is at most ~9 min, a machine is lost after 30 s idle):
-  1. `bash scripts/gpu_session.sh report_warp` carrying `.gpu/` (warp bundle + setup.sh) only: unpacks warp.
-  2. `bash scripts/gpu_session.sh report` carrying `.gpu_extras/` (extras bundle + setup.sh) and `.bench/`
-     (the files the last job returned, if any): prepares the machine (world, segmentations; ~2-3 min when
-     fresh), restores label stores and checkpoints from `.bench/`, runs the missing runs in plan order until
-     the job's deadline (BUDGET_S=540 s of wall clock), packs `$OUT`: `labels-*.tar.xz`, `runs-*.tar`,
-     `results.tgz`.
-  3. After each job: `tar xzf results.tgz` in the repository root (this folder and its `runs/` summaries),
-     commit them, and replace `.bench/` with the job's files. While the machine is warm, repeat step 2 (the
-     bundles are already unpacked there; carry `.bench/` anyway: a lost machine then resumes from it).
-  4. Any machine: `python scripts/report.py report=bench_gpu` rebuilds this page from the committed summaries.
+  **How to run** (the lead's GPU sessions: one call <= 10 min, a job ~9 min, a machine lost after ~30 s idle,
+  <= 64 MiB of working tree + carried folders a call, <= 8 files of <= 16 MiB back). Once, in the checkout
+  that runs (all three folders are ignored by git):
+  `mkdir -p .gpu .gpu_extras .bench && cp -r /work/shared/gpu/{warp,setup.sh} .gpu/ && cp -r /work/shared/gpu/{extras,setup.sh} .gpu_extras/`.
+  Calls of a session, in order (data stays at PMT_DATA_ROOT=/tmp/d, outside the tree, while the machine is warm):
+  1. fresh machine: `bash scripts/gpu_session.sh report_warp`, carry `[".gpu"]` only (59.3 MiB + the tree,
+     ~3.5 MiB: nothing else fits), timeout 300: unpacks warp (~1 min), prints the card and warp's version.
+  2. right after (< 30 s): `bash scripts/gpu_session.sh report`, carry `[".gpu_extras", ".bench"]` (19.7 MiB +
+     the tree + .bench/, the files the session's last job returned; keep the sum <= 64 MiB: `du -cb .gpu_extras
+     .bench | tail -1`), timeout 600. It runs prepare (world, segmentations when a label run is next), unpack
+     (.bench/ back under /tmp/d), scripts/report.py with run_missing and a deadline (BUDGET_S=540 s of wall clock
+     for the job, PACK_S=60 kept for packing), pack ($OUT: `labels-*.tar.xz` ~2.5 MB a store, `runs-*.tar` the
+     checkpoints of cut runs and of pre-training runs Fig. 7 still needs, `results.tgz`), then prints the
+     finished / missing runs and the claims table.
+  3. after every call: in the checkout, `tar xzf <files_at>/results.tgz` (this folder, its runs/ summaries, the
+     job's logs in .bench_logs/), `rm -rf .bench && mkdir .bench && cp <files_at>/labels-* <files_at>/runs-* .bench/`
+     (what is absent is fine), `git add docs/results/bench_gpu && git commit`.
+  4. while the machine is warm, repeat call 2 with carry `[]` (the bundles are unpacked and the data sits on
+     that machine; unpack keeps newer files): each further call ~9 min. If the machine was lost, start again
+     at call 1 (the next call 2 carries `.bench/`).
+  GPU time per call (estimates, H200-measured inputs): call 1 ~1 min; the first call 2 (fresh) ~9 min: world
+  ~1.5-2.5 min, then GT's 3 seeds side by side (~250 s; a cut run resumes from its last 5-epoch checkpoint);
+  the next call 2 ~9 min: segmentations ~2.5 min, then labels_single (~400 s: cut by the deadline, it resumes
+  by group). So ~20 GPU-minutes buy calls 1, 2, 2: the seeded GT row (Tab. 2 row 1, the 60 % claim) and most
+  of the single-trip labels. The next session starts at call 1 with `.bench/` holding that job's archives:
+  labels_single ends, labels_multi (~9 min), then Tab. 2's rows seed by seed (~11 min), and so on (plan:
+  conf/report/bench_gpu.yaml's comments); `python scripts/report.py report=bench_gpu` on any machine rebuilds
+  this page from the committed summaries and lists what is missing.
 common:
   - world=bench
   - device=cuda
@@ -72,8 +93,9 @@ train_common:
 runs:
   labels_single: {script: labels, shards: 4, estimate_s: 120}
   labels_multi: {script: labels, overrides: [recon.multi_trip=true], shards: 4, estimate_s: 120}
-  # Tab. 2 (tier 0)
-  gt: {overrides: ["+exp=[demo,gt]"], estimate_s: 250}
+  # Tab. 2 (tier 0). The GT row goes first (tier -1: before the label runs, which it does not need), so a
+  # session cut short still has a seeded GT row (its 3 seeds side by side in the first report job)
+  gt: {overrides: ["+exp=[demo,gt]"], estimate_s: 250, tier: -1}
   naive_single: {overrides: ["+exp=[demo,naive_single]"], after: [labels_single], estimate_s: 60}
   singletrip: {overrides: ["+exp=[demo,singletrip]"], after: [labels_single], estimate_s: 370}
   naive_multi: {overrides: ["+exp=[demo,naive_multi]"], after: [labels_multi], estimate_s: 190}

@@ -1,7 +1,7 @@
 # report=bench_gpu's whole GPU sequence on a CPU in minutes (tests/test_report_session.py, by hand):
 # the tiny world (2 locations), the tiny reconstruction at 1 epoch, 1-epoch training, 2 seeds, label
-# runs in 2 shards, one boundary row, Fig. 7 at 50 / 100 %. The numbers mean nothing; the plan, the
-# seeds, the deadline, the summaries and the archive round trip are bench_gpu's.
+# runs in 2 shards, one boundary row, Fig. 7 at 50 / 100 %. The numbers mean nothing; the plan (GT's seeds
+# first, then the label runs), the seeds, the deadline, the summaries and the archive round trip are bench_gpu's.
 #   PRESET=bench_smoke PMT_DATA_ROOT=/tmp/bench_smoke bash scripts/gpu_session.sh report
 defaults:
   - bench_gpu

@@ -46,7 +46,7 @@ class RunSpec:
     # label runs: processes that share the run's reconstruction groups (labels.shard / num_shards), side by side
     shards: int = 1
     estimate_s: float = 0.0  # expected wall clock with report.parallel runs side by side (0: unknown); see deadline_s
-    tier: int = 0  # runs plan by tier, then in preset order (label runs and dependencies first regardless)
+    tier: int = 0  # runs plan by tier, then in preset order (label runs first within a tier; dependencies first)
     # runs this one waits for without referring to them (a pseudo-label run after the label run that builds its
     # store, so that a deferred or cut label run defers it instead of letting it build the store itself)
     after: tuple[str, ...] = ()

@@ -204,7 +204,8 @@ def _seed_major(specs: dict[str, RunSpec], seeds: dict[str, tuple[int, ...]]) ->
 
 
 def _order(specs: dict[str, RunSpec]) -> list[str]:
-    """Run ids with every run after the runs it refers to (labels runs first where free)."""
+    """Run ids with every run after the runs it refers to: by tier, label runs first within a tier (a run of
+    a lower tier, e.g. the GT rows at tier -1, goes before the label runs: it needs none)."""
     deps = {i: sorted({m.group(2) for o in s.overrides for m in _REF.finditer(o)} | set(s.after)) for i, s in specs.items()}
     for i, ds in deps.items():
         unknown = [d for d in ds if d not in specs]
@@ -224,7 +225,7 @@ def _order(specs: dict[str, RunSpec]) -> list[str]:
         state[i] = 2
         out.append(i)
 
-    for i in sorted(specs, key=lambda i: (specs[i].script != "labels", list(specs).index(i))):
+    for i in sorted(specs, key=lambda i: (specs[i].tier, specs[i].script != "labels", list(specs).index(i))):
         visit(i, ())
     return out
 
@@ -276,6 +277,16 @@ def plan(cfg: ReportConfig, runs_root: str | Path, repo: str | Path | None = Non
                                      summaries / folder.name if summaries is not None else None,
                                      tuple(sorted({d for _, d in refs})))  # fmt: skip
     return planned
+
+
+def first_unfinished_needs_labels(planned: dict[str, PlannedRun]) -> bool:
+    """Whether the plan's first unfinished run is a label run or comes after one (trains on its labels);
+    False when it is label-free (e.g. the GT rows of tier -1) or every run has finished."""
+
+    def needs(run_id: str) -> bool:
+        return planned[run_id].script == "labels" or any(needs(d) for d in planned[run_id].deps)
+
+    return next((needs(i) for i, r in planned.items() if not r.finished), False)
 
 
 def members(cfg: ReportConfig) -> dict[str, tuple[str, ...]]:

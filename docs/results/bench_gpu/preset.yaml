@@ -43,7 +43,7 @@ runs:
     seeds: null
     shards: 1
     estimate_s: 250.0
-    tier: 0
+    tier: -1
     after: []
   naive_single:
     script: train
@@ -429,21 +429,43 @@ intro: "The paper's claims at benchmark scale (issue 20): world=bench (24 train 
   \ designed and checked on the CPU: coverage.md),\npseudo-labels with the reference\
   \ reconstruction, the tiny model with the pilot's recipe (batch 16,\nlr 3e-3, 30\
   \ epochs), 3 seeds for every Tab. 2 / Tab. 3 / boundary row and 2 for Fig. 7. The\
-  \ plan, with\neach phase's estimated GPU time: conf/report/bench_gpu.yaml.\n\n**How\
-  \ to run** (the lead's GPU sessions; a job is at most ~9 min, a machine is lost\
-  \ after 30 s idle):\n1. `bash scripts/gpu_session.sh report_warp` carrying `.gpu/`\
-  \ (warp bundle + setup.sh) only: unpacks warp.\n2. `bash scripts/gpu_session.sh\
-  \ report` carrying `.gpu_extras/` (extras bundle + setup.sh) and `.bench/`\n   (the\
-  \ files the last job returned, if any): prepares the machine (world, segmentations;\
-  \ ~2-3 min when\n   fresh), restores label stores and checkpoints from `.bench/`,\
-  \ runs the missing runs in plan order until\n   the job's deadline (BUDGET_S=540\
-  \ s of wall clock), packs `$OUT`: `labels-*.tar.xz`, `runs-*.tar`,\n   `results.tgz`.\n\
-  3. After each job: `tar xzf results.tgz` in the repository root (this folder and\
-  \ its `runs/` summaries),\n   commit them, and replace `.bench/` with the job's\
-  \ files. While the machine is warm, repeat step 2 (the\n   bundles are already unpacked\
-  \ there; carry `.bench/` anyway: a lost machine then resumes from it).\n4. Any machine:\
-  \ `python scripts/report.py report=bench_gpu` rebuilds this page from the committed\
-  \ summaries.\n"
+  \ plan, with\neach phase's estimated GPU time: conf/report/bench_gpu.yaml. The boundary\
+  \ study's CPU evidence (what each\nrecipe does to a perfect model, the fixed single-piece\
+  \ match): boundaries.md.\n\n**How to run** (the lead's GPU sessions: one call <=\
+  \ 10 min, a job ~9 min, a machine lost after ~30 s idle,\n<= 64 MiB of working tree\
+  \ + carried folders a call, <= 8 files of <= 16 MiB back). Once, in the checkout\n\
+  that runs (all three folders are ignored by git):\n`mkdir -p .gpu .gpu_extras .bench\
+  \ && cp -r /work/shared/gpu/{warp,setup.sh} .gpu/ && cp -r /work/shared/gpu/{extras,setup.sh}\
+  \ .gpu_extras/`.\nCalls of a session, in order (data stays at PMT_DATA_ROOT=/tmp/d,\
+  \ outside the tree, while the machine is warm):\n1. fresh machine: `bash scripts/gpu_session.sh\
+  \ report_warp`, carry `[\".gpu\"]` only (59.3 MiB + the tree,\n   ~3.5 MiB: nothing\
+  \ else fits), timeout 300: unpacks warp (~1 min), prints the card and warp's version.\n\
+  2. right after (< 30 s): `bash scripts/gpu_session.sh report`, carry `[\".gpu_extras\"\
+  , \".bench\"]` (19.7 MiB +\n   the tree + .bench/, the files the session's last\
+  \ job returned; keep the sum <= 64 MiB: `du -cb .gpu_extras\n   .bench | tail -1`),\
+  \ timeout 600. It runs prepare (world, segmentations when a label run is next),\
+  \ unpack\n   (.bench/ back under /tmp/d), scripts/report.py with run_missing and\
+  \ a deadline (BUDGET_S=540 s of wall clock\n   for the job, PACK_S=60 kept for packing),\
+  \ pack ($OUT: `labels-*.tar.xz` ~2.5 MB a store, `runs-*.tar` the\n   checkpoints\
+  \ of cut runs and of pre-training runs Fig. 7 still needs, `results.tgz`), then\
+  \ prints the\n   finished / missing runs and the claims table.\n3. after every call:\
+  \ in the checkout, `tar xzf <files_at>/results.tgz` (this folder, its runs/ summaries,\
+  \ the\n   job's logs in .bench_logs/), `rm -rf .bench && mkdir .bench && cp <files_at>/labels-*\
+  \ <files_at>/runs-* .bench/`\n   (what is absent is fine), `git add docs/results/bench_gpu\
+  \ && git commit`.\n4. while the machine is warm, repeat call 2 with carry `[]` (the\
+  \ bundles are unpacked and the data sits on\n   that machine; unpack keeps newer\
+  \ files): each further call ~9 min. If the machine was lost, start again\n   at\
+  \ call 1 (the next call 2 carries `.bench/`).\nGPU time per call (estimates, H200-measured\
+  \ inputs): call 1 ~1 min; the first call 2 (fresh) ~9 min: world\n~1.5-2.5 min,\
+  \ then GT's 3 seeds side by side (~250 s; a cut run resumes from its last 5-epoch\
+  \ checkpoint);\nthe next call 2 ~9 min: segmentations ~2.5 min, then labels_single\
+  \ (~400 s: cut by the deadline, it resumes\nby group). So ~20 GPU-minutes buy calls\
+  \ 1, 2, 2: the seeded GT row (Tab. 2 row 1, the 60 % claim) and most\nof the single-trip\
+  \ labels. The next session starts at call 1 with `.bench/` holding that job's archives:\n\
+  labels_single ends, labels_multi (~9 min), then Tab. 2's rows seed by seed (~11\
+  \ min), and so on (plan:\nconf/report/bench_gpu.yaml's comments); `python scripts/report.py\
+  \ report=bench_gpu` on any machine rebuilds\nthis page from the committed summaries\
+  \ and lists what is missing.\n"
 label_variant: []
 label_variant_required: false
 exclude: []
