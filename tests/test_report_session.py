@@ -31,7 +31,7 @@ def _job(tmp: Path, machine: str, out: str, archives: str, budget: int) -> str:
 
 @pytest.mark.slow
 def test_bench_sequence_resumes_across_jobs_and_machines(tmp_path):
-    first = _job(tmp_path, "machine_a", "out1", "none", budget=1200)  # GT, the labels, then the deadline cuts
+    first = _job(tmp_path, "machine_a", "out1", "none", budget=900)  # GT, the labels, then the deadline cuts
     files = sorted(p.name for p in (tmp_path / "out1").iterdir())
     assert "results.tgz" in files and sum(f.startswith("labels-") for f in files) == 2, first[-2000:]
     assert len(files) <= 8

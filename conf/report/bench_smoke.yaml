@@ -1,6 +1,6 @@
 # report=bench_gpu's whole GPU sequence on a CPU in minutes (tests/test_report_session.py, by hand):
 # the tiny world (2 locations), the tiny reconstruction at 1 epoch, 1-epoch training, 2 seeds, label
-# runs in 2 shards, one boundary row, Fig. 7 at 50 / 100 %. The numbers mean nothing; the plan (GT's seeds
+# runs in 2 shards, one boundary row, Fig. 7 at 50 / 100 % (seed 0). The numbers mean nothing; the plan (GT's seeds
 # first, then the label runs), the seeds, the deadline, the summaries and the archive round trip are bench_gpu's.
 #   PRESET=bench_smoke PMT_DATA_ROOT=/tmp/bench_smoke bash scripts/gpu_session.sh report
 defaults:
@@ -40,7 +40,7 @@ fig7:
   fractions: [0.5, 1.0]  # 1 and 2 of the 2 training trips
   base_epochs: 1
   base_checkpoint_every: 1
-  seeds: [0, 1]
+  seeds: [0]  # one seed: the round trip of the pre-training checkpoint is what is tested
 claims:
   - {label: "PseudoMapTrainer improves on naive multi-trip training", run: multitrip, baseline: naive_multi, paper: "13.2 vs 10.5 (+2.7)"}
   - {label: "GT row reaches 60 %", run: gt, threshold: 0.6}
