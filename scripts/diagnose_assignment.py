@@ -67,7 +67,7 @@ def diagnose(overrides: list[str], samples: int, batch_size: int, seed: int = 0)
     from mapping.run_config import compose_run  # noqa: PLC0415
     from mapping.train.dataset import MapDataset, TargetSpec, collate, keyframes  # noqa: PLC0415
     from mapping.train.losses import MapCriterion  # noqa: PLC0415
-    from mapping.train.matching import make_assigner  # noqa: PLC0415
+    from mapping.train.assign.matching import make_assigner  # noqa: PLC0415
     from mapping.train.run import pseudo_label_store  # noqa: PLC0415
     from mapping.train.targets import element_targets  # noqa: PLC0415
 

@@ -5,7 +5,9 @@
 
 File formats: mapping/eval/io.py. Writes <out>.json ({mode: result}) and <out>.md (the
 table) and prints the table. --masks enables the observed-area mode (default: both
-modes when masks are given, else full range only).
+modes when masks are given, else full range only). Inputs that record which data they
+were made from (mapping.eval.io provenance) must name the same data; a token named twice
+in one file is an error.
 """
 
 from __future__ import annotations
@@ -14,7 +16,9 @@ import argparse
 import sys
 
 from mapping.eval.chamfer_ap import evaluate_chamfer_ap, markdown_table
-from mapping.eval.io import EvalInputError, load_ground_truth, load_masks, load_predictions, write_results
+from mapping.eval.io import (
+    EvalInputError, check_same_data, load_ground_truth, load_masks, load_predictions, write_results,
+)  # fmt: skip
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -30,6 +34,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--no-buffer-filter", action="store_true", help="score every pair, not only MapTR's buffer-overlapping ones"
     )
     p.add_argument("--missing", choices=("error", "empty"), default="error", help="GT tokens without predictions")
+    p.add_argument("--resample-all", action="store_true",
+                   help="resample every prediction to 100 points, also one of exactly 100 (MapTR leaves those as they are)")
     return p.parse_args(argv)
 
 
@@ -42,6 +48,7 @@ def main(argv=None) -> int:
     try:
         preds, gts = load_predictions(args.pred), load_ground_truth(args.gt)
         masks = load_masks(args.masks) if args.masks else None
+        check_same_data([args.gt, args.pred, args.masks])  # inputs that record their data must agree
         results = []
         for mode in modes:
             results.append(
@@ -53,6 +60,7 @@ def main(argv=None) -> int:
                     reclose_cut_polygons=not args.open_cut_polygons,
                     buffer_filter=not args.no_buffer_filter,
                     missing=args.missing,
+                    keep_exact_count=not args.resample_all,
                 )
             )
     except EvalInputError as e:

@@ -9,11 +9,11 @@ Overrides after the action compose the report app (scripts/report.py's: report=<
 report.*). `prepare` builds what every run of the preset shares, with all cores: the world (simulated
 on the preset's device) and the segmentation cache of every trip (mapping.labels.segment_cache.
 segment_trips; the synthetic segmenter is a CPU step of ~0.1 s an image), the latter only when the
-first unfinished run needs labels (--segment auto: a fresh machine's first job trains the GT rows). `pack` writes the label
-stores and the checkpoints unfinished runs need (mapping.report.transfer), plus results.tgz: the
-report's folder (README, figures, runs.json) and the committed run summaries, to be unpacked into the
-repository and committed (the job's logs land in .bench_logs/, ignored). scripts/gpu_session.sh's `report` phase runs prepare, unpack, the report
-within its deadline and pack.
+first unfinished run needs labels (--segment auto: a fresh machine's first job trains the GT rows).
+`pack` writes the label stores and the checkpoints unfinished runs need (mapping.report.transfer),
+plus results.tgz: the report's folder (README, figures, runs.json) and the committed run summaries,
+to be unpacked into the repository and committed (the job's logs land in .bench_logs/, ignored).
+scripts/gpu_session.sh's `report` phase runs prepare, unpack, the report within its deadline and pack.
 """
 
 from __future__ import annotations

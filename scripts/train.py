@@ -34,6 +34,7 @@ made the tiny model's step ~15x slower (12 s instead of 0.75 s) on the 2-core de
 from __future__ import annotations
 
 import logging
+import os
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -51,9 +52,12 @@ def main(cfg: DictConfig) -> float:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     hc = HydraConfig.get()
-    report = train(RunConfig.from_hydra(cfg, hc.runtime.choices), list(hc.overrides.task))
-    if report.evals:  # rank 0 (the others do not evaluate)
-        print(report.evals[-1].markdown, end="")
+    run = RunConfig.from_hydra(cfg, hc.runtime.choices)
+    report = train(run, list(hc.overrides.task))
+    if os.environ.get("RANK", "0") == "0":
+        from mapping.train.summary import run_summary  # noqa: PLC0415
+
+        print(run_summary(report, run.train.log_dir), end="")
     return final_map(report)
 
 

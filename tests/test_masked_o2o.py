@@ -10,12 +10,13 @@ import torch
 from mapping.conventions import BEV, MASK_SPLIT_SHAPE, MapClass, normalize_points
 from mapping.model.model import MapOutputs
 from mapping.model.view_transform import DepthBins
-from mapping.train.assign import AssignConfig, AssignmentResult, SolveStatus
+from mapping.train.assign import AssignConfig, AssignmentProblem, AssignmentResult, SolveStatus
+from mapping.train.assign.masked_o2o import border_cells, fold, labels_touching_border
+from mapping.train.assign.matching import MaskAwareAssigner, Matching, Matchings
+from mapping.train.assign.matching import unfold_single_pieces as unfold
+from mapping.train.assign.problem import ProblemBatch
 from mapping.train.config import LossConfig
-from mapping.train.costs import AssignmentProblem
 from mapping.train.losses import MapCriterion
-from mapping.train.masked_o2o import border_cells, fold, labels_touching_border, unfold
-from mapping.train.matching import MaskAwareAssigner
 
 L = 20
 
@@ -50,22 +51,42 @@ def test_labels_touching_the_observed_border():
     assert touches.tolist() == [[True, False, False]]  # padding never touches
 
 
-def _problem(o2o, sub_owner, sub_cost):
-    o2o, sub_cost = np.asarray(o2o, float), np.asarray(sub_cost, float)
-    return AssignmentProblem(o2o, np.zeros(o2o.shape[1], np.int64), np.asarray(sub_owner, np.int64), sub_cost,
-                             np.zeros_like(sub_cost))  # fmt: skip
+def fold_reference(problem: AssignmentProblem, piece_cost: np.ndarray, single: np.ndarray, touches: np.ndarray):
+    """The fold on one host problem: piece_cost (Q, G) the c_o2o of each prediction's single observed piece (rows
+    where `single`, the predictions the mask cuts into one piece); where it is lower and the label touches the
+    observed border, it replaces the whole prediction's cost. Returns the problem and (Q, G) where it did."""
+    swapped = np.asarray(single, bool)[:, None] & np.asarray(touches, bool)[None, :] & (piece_cost < problem.o2o_cost)
+    return dataclasses.replace(problem, o2o_cost=np.where(swapped, piece_cost, problem.o2o_cost)), swapped
 
 
-def test_fold_takes_the_cheaper_piece_only_for_cut_predictions_and_border_labels():
-    # prediction 0: cut, one piece (cheap against label 0); 1: uncut (its piece is itself); 2: two pieces
-    prob = _problem([[9.0, 9.0], [9.0, 9.0], [9.0, 9.0]], [0, 1, 2, 2], [[1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0]])
-    folded, swapped = fold(prob, np.array([True, False]), np.array([True, False, True]))
-    assert swapped.tolist() == [[True, False], [False, False], [False, False]]
-    assert folded.o2o_cost[0].tolist() == [1.0, 9.0] and folded.o2o_cost[1:].tolist() == prob.o2o_cost[1:].tolist()
-    result = AssignmentResult(np.array([0, 1, -1]), ((), (), ()), (), (), 10.0, SolveStatus.HUNGARIAN)
-    back = unfold(result, swapped)
-    assert back.o2o.tolist() == [-1, 1, -1] and back.o2m == ((0,), (), ()) and back.label_groups() == ((0,), (1,), ())
-    assert unfold(result, np.zeros_like(swapped)) is result
+def unfold_reference(result: AssignmentResult, swapped: np.ndarray) -> AssignmentResult:
+    rows = np.flatnonzero(result.o2o >= 0)
+    hit = rows[swapped[rows, result.o2o[rows]]]
+    o2o, o2m = result.o2o.copy(), list(result.o2m)
+    for i in hit:
+        o2m[i], o2o[i] = (int(o2o[i]),), -1
+    return dataclasses.replace(result, o2o=o2o, o2m=tuple(o2m))
+
+
+def test_fold_takes_the_cheaper_piece_only_for_single_pieces_and_border_labels():
+    # problem 0 (sample 0): prediction 0 has one piece, cheap against label 0 (touching) and label 1 (not);
+    # prediction 1 has no single piece; problem 1 (sample 1): no label touches
+    o2o = torch.full((2, 2, 2), 9.0, dtype=torch.float64)
+    pb = ProblemBatch(o2o, torch.zeros((2, 2), dtype=torch.long), torch.ones((2, 2), dtype=torch.long),
+                      torch.zeros((2, 2, 2, 2), dtype=torch.float64), torch.zeros((2, 2, 2, 2), dtype=torch.float64))
+    piece = torch.full_like(o2o, 1.0)
+    one = torch.tensor([[True, False], [True, False]])
+    touches = torch.tensor([[True, False], [False, False]])
+    folded, swapped = fold(pb, piece, one, touches, torch.tensor([0, 1]))
+    assert swapped.tolist() == [[[True, False], [False, False]], [[False, False], [False, False]]]
+    assert folded.o2o_cost[0, 0].tolist() == [1.0, 9.0] and bool((folded.o2o_cost.flatten()[1:] == 9.0).all())
+    # layers 1 x B 2: sample 0's prediction 0 took label 0 (a swapped pair), prediction 1 label 1
+    result = AssignmentResult(np.array([0, 1]), ((), ()), (), (), 10.0, SolveStatus.HUNGARIAN)
+    empty = AssignmentResult(np.array([-1, -1]), ((), ()), (), (0, 1), 0.0, SolveStatus.EMPTY)
+    m = Matchings.from_results([[Matching(result, np.zeros(2, bool)), Matching(empty, np.zeros(2, bool))]], 2, 4, "cpu")
+    back = unfold(m, swapped)[0][0].result
+    assert back.o2o.tolist() == [-1, 1] and back.o2m == ((0,), ()) and back.label_groups() == ((0,), (1,))
+    assert unfold(m, torch.zeros_like(swapped))[0][0].result.o2o.tolist() == [0, 1]
 
 
 def _outputs(points: torch.Tensor, classes: list[int]) -> MapOutputs:
@@ -100,7 +121,7 @@ def test_a_correct_boundary_leaving_the_observed_area_keeps_its_length():
     for flag in (True, False):
         cfg = AssignConfig(single_piece_o2m=flag)
         outputs = _outputs(gt[None], [int(MapClass.BOUNDARY)])
-        m = MaskAwareAssigner(cfg)(outputs, _Batch())[0][0]
+        m = MaskAwareAssigner(dataclasses.replace(cfg, solver="host"))(outputs, _Batch())[0][0]
         total = MapCriterion(losses)(outputs, _Batch(), [[m]]).total
         grad = torch.autograd.grad(total, outputs.points)[0][0, 0, 0]
         shrink[flag] = float(grad.norm())

@@ -11,7 +11,7 @@ import torch
 
 from engine.recon import losses as L
 from engine.recon.bev import render_bev
-from engine.recon.config import ReconConfig
+from engine.recon.config import ReconConfig, StepEngine
 from engine.recon.field import build_surfel_grid
 from engine.recon.model import MASK_CLASS, SurfelModel
 from engine.recon.optimize import make_reconstruction, optimise, save_checkpoint
@@ -112,9 +112,11 @@ def test_cull_view_keeps_the_ground_box_ahead(road):
 
 
 def test_static_cull_equals_exact(road):
-    """The sync-free padded culling (CUDA's default) renders and steps like the exact one."""
-    exact = make_reconstruction(road.poses, road.views, CFG, static_cull=False)
-    static = make_reconstruction(road.poses, road.views, CFG, static_cull=True)
+    """The sync-free padded culling (CUDA's default) renders and steps like the exact one (the former engine;
+    tests/test_recon_fused.py covers the fused one's cull table)."""
+    cfg = dataclasses.replace(CFG, engine=StepEngine(fused=False))
+    exact = make_reconstruction(road.poses, road.views, cfg, static_cull=False)
+    static = make_reconstruction(road.poses, road.views, cfg, static_cull=True)
     assert exact.cull_capacity is None and static.cull_capacity % 1024 == 0
     counts = [len(cull_view(exact.model.xy, road.views, i, CFG.cull_ahead, CFG.cull_behind, CFG.cull_width))
               for i in range(road.views.num_views)]
@@ -204,15 +206,15 @@ def test_checkpoint_resume_equals_uninterrupted_and_is_deterministic(road, tmp_p
     optimise(again, progress=False)
     ckpt = tmp_path / "ckpt.pt"
     part = make_reconstruction(road.poses, road.views, cfg)
-    assert optimise(part, ckpt, stop_after=17, progress=False)["steps"] == 17  # mid-epoch, between checkpoints
+    assert optimise(part, ckpt, stop_after=17, progress=False).steps == 17  # mid-epoch, between checkpoints
     resumed = make_reconstruction(road.poses, road.views, cfg)
-    assert optimise(resumed, ckpt, progress=False)["steps"] == stats["steps"] - 17
+    assert optimise(resumed, ckpt, progress=False).steps == stats.steps - 17
     ref = _params(straight)
     for name, other in (("rerun", again), ("resumed", resumed)):
         got = _params(other)
         for k, v in ref.items():
             assert torch.equal(v, got[k]), f"{name}: {k} differs"
-    assert resumed.step_index == straight.step_index == stats["steps"]
+    assert resumed.step_index == straight.step_index == stats.steps
     assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temporary file
 
 
@@ -260,8 +262,8 @@ def test_bev_render_of_known_surfels():
 
 
 def test_synthetic_benchmark_scene_and_script(monkeypatch, capsys):
-    """engine.recon.synthetic at toy size, and scripts/bench_recon.py end to end on it."""
-    from engine.recon.synthetic import synthetic_road
+    """benchmarks.road at toy size, and scripts/bench_recon.py end to end on it."""
+    from benchmarks.road import synthetic_road
 
     road = synthetic_road(length=6.0, spacing=0.25, width=64, height=18, frame_step=3.0)
     assert road.views.num_views == 3 * 6 and road.views.num_exposures == 6
@@ -280,4 +282,4 @@ def test_synthetic_benchmark_scene_and_script(monkeypatch, capsys):
     monkeypatch.setattr("sys.argv", ["bench_recon.py", "--device", "cpu", "--small", "--steps", "5", "--warmup", "1"])
     bench.main()
     out = capsys.readouterr().out
-    assert "it/s" in out and "breakdown" in out
+    assert "it/s" in out and "forward" in out and "fused kernels vs twins: PASS; engines agree within 0.01: PASS" in out

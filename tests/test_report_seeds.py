@@ -131,7 +131,7 @@ def test_seeded_tables_claims_and_missing_runs(tmp_path):
 
 
 def test_summaries_stand_in_for_run_folders(tmp_path):
-    cfg = seeded_preset(fig7=None)
+    cfg = seeded_preset(fig7=None, summaries_dir="docs/summaries")  # inside the report: rows link to them
     planned = plan(cfg, tmp_path / "runs", repo=tmp_path)
     _finish(planned, VALUES)
     summary = write_summary(planned["gt_s0"].folder, "train", planned["gt_s0"].summary, "/tmp/d", tmp_path)
@@ -146,14 +146,20 @@ def test_summaries_stand_in_for_run_folders(tmp_path):
     import shutil
 
     shutil.rmtree(planned["gt_s0"].folder)
-    again = plan(seeded_preset(fig7=None, runs={**cfg.runs, "dep": RunSpec("train", ("a={run:gt}",))}),
+    again = plan(seeded_preset(fig7=None, summaries_dir="docs/summaries",
+                               runs={**cfg.runs, "dep": RunSpec("train", ("a={run:gt}",))}),
                  tmp_path / "runs", repo=tmp_path)  # fmt: skip
     assert again["gt_s0"].finished and not again["gt_s0"].local and again["gt_s0"].result_folder == summary
     outcomes = execute(again, run_missing=True, log=lambda s: None, launcher=lambda *a: Outcome(a[0].id, "ran"))
     assert outcomes["gt_s0"].status == "finished"
     assert outcomes["dep_s0"].status == "blocked" and "needs the run folder of gt_s0" in outcomes["dep_s0"].message
     md = write_report(cfg, again, outcomes, tmp_path / "docs").read_text()
-    assert "finished (summary)" in md and "](../summaries/" in md
+    assert "finished (summary)" in md and f"](summaries/{summary.name})" in md  # the committed summary, no copy
+    assert not (tmp_path / "docs" / "runs" / "gt_s0.json").exists() and (tmp_path / "docs" / "runs" / "gt_s1.json").is_file()
+    outside = plan(seeded_preset(fig7=None, runs={**cfg.runs, "dep": RunSpec("train", ("a={run:gt}",))}),
+                   tmp_path / "runs", repo=tmp_path)  # fmt: skip
+    elsewhere = write_report(seeded_preset(fig7=None), outside, outcomes, tmp_path / "report2").read_text()
+    assert "](../" not in elsewhere  # summaries outside the report folder: never linked
 
 
 class SlowLauncher:

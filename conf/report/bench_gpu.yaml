@@ -105,7 +105,7 @@ runs:
   ablation_render_dir: {overrides: ["+exp=[demo,ablation/r3_render_dir]"], after: [labels_single], estimate_s: 320, tier: 1}
   ablation_pv_seg: {overrides: ["+exp=[demo,ablation/r4_pv_seg]"], after: [labels_single], estimate_s: 330, tier: 1}
   # The boundary study (tier 2): multi-trip PseudoMapTrainer with one component changed each. bdry_former is
-  # the program before the single-piece fix (mapping.train.masked_o2o; docs/results/bench_gpu/boundaries.md)
+  # the program before the single-piece fix (mapping.train.assign.masked_o2o; docs/results/bench_gpu/boundaries.md)
   bdry_former: {overrides: ["+exp=[demo,multitrip]", assign.single_piece_o2m=false], after: [labels_multi], estimate_s: 280, tier: 2}
   bdry_no_dice: {overrides: ["+exp=[demo,multitrip]", train.loss.dice_weight=0.0], after: [labels_multi], estimate_s: 260, tier: 2}
   bdry_dice5: {overrides: ["+exp=[demo,multitrip]", train.loss.dice_weight=5.0], after: [labels_multi], estimate_s: 280, tier: 2}

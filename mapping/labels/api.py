@@ -8,18 +8,21 @@ per-keyframe coverage and stage times) and writes label_eval.json into out_dir a
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the labels package imports nothing of mapping.train (which mapping.run_config gathers)
+    from mapping.labels.records import LabelEval
     from mapping.run_config import RunConfig
 
 LABEL_EVAL_FILE = "label_eval.json"
 
 
-def make_labels(run: RunConfig, out_dir: str | Path | None = None, overrides: Sequence[str] = ()) -> dict | None:
-    """The label_eval report of the finished store, or None for a shard that leaves the store unfinished."""
+def make_labels(run: RunConfig, out_dir: str | Path | None = None, overrides: Sequence[str] = ()) -> LabelEval | None:
+    """The label_eval record of the finished store, or None for a shard that leaves the store unfinished."""
+    t0 = time.perf_counter()
     from mapping.data.io import atomic_write_json  # noqa: PLC0415 (heavy imports)
     from mapping.data.simulate import resolve_device  # noqa: PLC0415
     from mapping.data.source import open_source  # noqa: PLC0415
@@ -39,11 +42,12 @@ def make_labels(run: RunConfig, out_dir: str | Path | None = None, overrides: Se
     if labels is None:
         print("shard done; other shards are still running")
         return None
-    report = label_eval(labels, store, overrides)
-    cov = report["ap"]["all"]["coverage"]
-    print(f"label store {labels.root}: {cov['n']} keyframes, mean coverage {cov['mean']:.3f}")
-    print(report["markdown"])
+    report = label_eval(labels, store, overrides, wall_s=time.perf_counter() - t0)
+    cov = report.ap["all"].coverage
+    print(f"label store {labels.root}: {cov.n} keyframes, mean coverage {cov.mean or 0.0:.3f}; "
+          f"{report.timings.wall_s:.1f} s in this run")
+    print(report.markdown)
     if out_dir is not None:
-        atomic_write_json(Path(out_dir) / LABEL_EVAL_FILE, report)
+        atomic_write_json(Path(out_dir) / LABEL_EVAL_FILE, report.to_json())
         print(f"wrote {Path(out_dir) / LABEL_EVAL_FILE}")
     return report

@@ -53,6 +53,7 @@ class PointSamplingAttention(nn.Module):
         self.attention_weights = nn.Linear(embed_dims, heads * points)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.dropout = nn.Dropout(dropout)
+        self._cell_sizes: dict[tuple, torch.Tensor] = {}
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -70,6 +71,14 @@ class PointSamplingAttention(nn.Module):
             nn.init.xavier_uniform_(lin.weight)
             nn.init.zeros_(lin.bias)
 
+    def _cell_size(self, like: torch.Tensor, hb: int, wb: int) -> torch.Tensor:
+        """(1 / H, 1 / W) on like's device, made once per BEV shape: a new tensor per call would be a
+        host-to-device copy, which waits for the device (and cannot be captured in a CUDA graph)."""
+        key = (like.device, like.dtype, hb, wb)
+        if key not in self._cell_sizes:
+            self._cell_sizes[key] = torch.tensor([1.0 / hb, 1.0 / wb], dtype=like.dtype, device=like.device)
+        return self._cell_sizes[key]
+
     def forward(self, query: torch.Tensor, query_pos: torch.Tensor, reference: torch.Tensor, bev: torch.Tensor):
         """query, query_pos (B, M, C); reference (B, M, 2) as (u, v); bev (B, C, H, W) -> (B, M, C), residual added."""
         b, m, c = query.shape
@@ -80,8 +89,7 @@ class PointSamplingAttention(nn.Module):
         q = query + query_pos
         offsets = self.sampling_offsets(q).view(b, m, nh, npts, 2)
         # Offsets are in BEV cells along (x, y); u spans H rows and v spans W columns.
-        scale = offsets.new_tensor([1.0 / hb, 1.0 / wb])
-        loc = reference[:, :, None, None, :] + offsets * scale  # (B, M, heads, P, 2) as (u, v)
+        loc = reference[:, :, None, None, :] + offsets * self._cell_size(offsets, hb, wb)  # (B, M, heads, P, 2) (u, v)
         grid = points_to_grid(loc).permute(0, 2, 1, 3, 4).reshape(b * nh, m, npts, 2)
         sampled = F.grid_sample(value, grid.to(value.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
         weights = self.attention_weights(q).view(b, m, nh, npts).softmax(-1)
@@ -89,6 +97,21 @@ class PointSamplingAttention(nn.Module):
         out = (sampled * weights.to(sampled.dtype)).sum(-1)  # (B heads, C / heads, M)
         out = out.view(b, c, m).transpose(1, 2)
         return query + self.dropout(self.output_proj(out))
+
+
+def self_attention(mha: nn.MultiheadAttention, qk: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """mha(qk, qk, value)[0] (batch first, no mask) in fewer launches: query and key share their input, so
+    their projections are one matmul, then scaled_dot_product_attention (dropout on the attention weights
+    while training, as nn.MultiheadAttention). The module's parameters are used as they are, so
+    checkpoints are unchanged. The decoder runs this 2 x layers times per forward: at the R50 preset's
+    small tensors each launch saved is time saved."""
+    n, s, c = qk.shape
+    heads = mha.num_heads
+    w, b = mha.in_proj_weight, mha.in_proj_bias
+    q, k = F.linear(qk, w[: 2 * c], b[: 2 * c]).view(n, s, 2, heads, c // heads).permute(2, 0, 3, 1, 4)
+    v = F.linear(value, w[2 * c :], b[2 * c :]).view(n, s, heads, c // heads).transpose(1, 2)
+    out = F.scaled_dot_product_attention(q, k, v, dropout_p=mha.dropout if mha.training else 0.0)
+    return mha.out_proj(out.transpose(1, 2).reshape(n, s, c))
 
 
 class DecoderLayer(nn.Module):
@@ -108,8 +131,7 @@ class DecoderLayer(nn.Module):
         self.dropout = nn.Dropout(cfg.dropout)
 
     def _self(self, k: int, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        qk = x + pos
-        return self.norms[k](x + self.dropout(self.self_attn[k](qk, qk, x, need_weights=False)[0]))
+        return self.norms[k](x + self.dropout(self_attention(self.self_attn[k], x + pos, x)))
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, reference: torch.Tensor, bev: torch.Tensor) -> torch.Tensor:
         """x, pos (B, Q, L, C); reference (B, Q, L, 2) -> (B, Q, L, C)."""

@@ -1,12 +1,15 @@
-"""One preset -> its runs (launched when missing) -> README.md, PNGs, runs.json and preset.yaml in out_dir.
+"""One preset -> its runs (launched when missing) -> README.md, PNGs, runs/, runs.json and preset.yaml in out_dir.
 
 README.md holds Tab. 1, Tab. 2, Tab. 3, Tab. S1, Fig. 5 (+ its numbers), Fig. 7 (+ its
-numbers), the boundary study and the claims table; every row links to the run folder (or the
-committed summary, report.summaries_dir) it reads; "What is missing" lists every run without a
-result with its exact command and the preset's resume hint, and the last section lists each
-run's status, folder and command line. A run that failed, is blocked by a failed dependency, was
-cut or deferred by the deadline, or was not run (report.run_missing=false) shows its status in
-place of numbers. Seeded rows show mean ± std over their seeds.
+numbers), the boundary study and the claims table; every row links to the summary of the run it
+reads inside out_dir: the committed summary (report.summaries_dir) where it lies there, else
+runs/<id>.json (a training run's report.json, a label run's label_eval.json without its
+per-group details). "What is missing" lists every run without a result with its exact command
+and the preset's resume hint, and the last section lists each run's status, summary and command
+line. A run that failed, is blocked by a failed dependency, was cut or deferred by the deadline,
+or was not run (report.run_missing=false) shows its status in place of numbers. Seeded rows show
+mean ± std over their seeds. out_dir is committed (docs/results/<preset>/), so nothing in it
+names a folder of the machine that built it (mapping.report.portable) or links outside it.
 """
 
 from __future__ import annotations
@@ -19,11 +22,12 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json
+from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json, read_json
 from mapping.report import figures, tables
 from mapping.report.claims import tab_claims
 from mapping.report.collect import read_label_eval, read_train_result
 from mapping.report.config import ReportConfig
+from mapping.report.portable import Portable, data_root_of
 from mapping.report.runs import (
     NOT_AVAILABLE, REPO, SCRIPT_FILES, Outcome, PlannedRun, command, control_run, execute, fraction_tag, gt_only_run,
     members, plan,
@@ -32,31 +36,51 @@ from mapping.report.stats import mean_std
 from mapping.report.summaries import read_result, read_run_record, summary_size, write_summary
 
 
-def _status(o: Outcome, run: PlannedRun | None = None) -> str:
+def _status(o: Outcome, portable: Portable, run: PlannedRun | None = None) -> str:
     if o.status == "finished" and run is not None and not run.local:
         return "finished (summary)"
-    return {"finished": "finished (found)", "ran": f"ran ({o.seconds:.0f} s)"}.get(o.status, f"{o.status}: {o.message}")
+    done = {"finished": "finished (found)", "ran": f"ran ({o.seconds:.0f} s)"}
+    return done.get(o.status, portable.text(f"{o.status}: {o.message}"))
 
 
-def _command_text(run: PlannedRun, planned: dict[str, PlannedRun]) -> str:
+def _command_text(run: PlannedRun, planned: dict[str, PlannedRun], portable: Portable) -> str:
     try:
         cmd = command(run, planned, python="python")
     except (ValueError, DataError, KeyError):  # a {store:ID} whose label run is not finished
         cmd = ["python", SCRIPT_FILES[run.script], *run.overrides, *run.folder_overrides()]
-    return shlex.join(cmd)
+    return portable.text(shlex.join(cmd))
 
 
-def _portable(cmd: str, cfg: ReportConfig) -> str:
-    """A command line with the data root as $PMT_DATA_ROOT (what the entry scripts read), not this machine's path."""
-    root = _data_root(cfg)
-    return cmd.replace(str(Path(root).absolute()), "$PMT_DATA_ROOT") if root else cmd
+SUMMARY_DIR = "runs"  # out_dir/runs/<id>.json
+_LABEL_FIELDS = ("version", "store", "ap", "overrides")
 
 
-def collect(planned: dict[str, PlannedRun], outcomes: dict[str, Outcome]) -> tuple[dict, dict]:
+def run_summary(run: PlannedRun, portable: Portable) -> dict:
+    """What a committed report keeps of a finished run: its report.json (training) or its label_eval.json
+    with only the AP, the coverage and split of each keyframe and the total time (labels), paths rewritten."""
+    record = read_json(run.done_file)
+    if run.script == "labels":
+        keyframes = {t: {"split": k.get("split"), "coverage": k.get("coverage")} for t, k in record["keyframes"].items()}
+        total = {"total_s": record.get("timings", {}).get("total_s", 0.0)}
+        record = {**{k: record[k] for k in _LABEL_FIELDS if k in record}, "keyframes": keyframes, "timings": total}
+    return portable.value(record)
+
+
+def _inside(path: Path | None, folder: Path) -> Path | None:
+    """path relative to folder when it is an existing folder below it, else None."""
+    if path is None or not path.is_dir():
+        return None
+    try:
+        return path.absolute().relative_to(folder.absolute())
+    except ValueError:
+        return None
+
+
+def collect(planned: dict[str, PlannedRun], outcomes: dict[str, Outcome], portable: Portable) -> tuple[dict, dict]:
     """Results of the finished runs and a status line per run."""
     results, status = {}, {}
     for run_id, run in planned.items():
-        status[run_id] = _status(outcomes[run_id], run)
+        status[run_id] = _status(outcomes[run_id], portable, run)
         if not run.finished:
             continue
         where = run.result_folder
@@ -77,25 +101,31 @@ def _cards(planned: dict[str, PlannedRun], results: dict) -> str:
     return (" Machines: " + ", ".join(f"{c} ({n} runs)" for c, n in sorted(counts.items())) + ".") if counts else ""
 
 
-def _link_folder(run: PlannedRun) -> Path:
-    """What a row links to: the committed summary when there is one (run folders live outside the repository)."""
-    return run.summary if run.summary is not None and run.summary.is_dir() else run.result_folder
-
-
 def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: dict[str, Outcome], out_dir: Path,
-                 seconds: float = 0.0) -> Path:  # fmt: skip
-    """README.md + figures + runs.json into out_dir from the runs' current state."""
+                 seconds: float = 0.0, runs_root: Path | None = None) -> Path:  # fmt: skip
+    """README.md + figures + runs/<id>.json + runs.json into out_dir from the runs' current state."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    results, status = collect(planned, outcomes)
-    status = {i: _portable(v, cfg) for i, v in status.items()}
-    outcomes = {i: dataclasses.replace(o, message=_portable(o.message, cfg)) for i, o in outcomes.items()}
-    runs = tables.Runs({i: _link_folder(r) for i, r in planned.items()}, status, results, out_dir, members(cfg))
+    portable = Portable.of(REPO, data_root_of(cfg.common), runs_root)
+    results, status = collect(planned, outcomes, portable)
+    outcomes = {i: dataclasses.replace(o, message=portable.text(o.message)) for i, o in outcomes.items()}
+    summaries = {}
+    for run_id in results:
+        run = planned[run_id]
+        committed = _inside(run.summary, out_dir)  # the committed summary, when it lies in the report: no copy
+        if committed is not None:
+            summaries[run_id] = committed
+        elif run.local:
+            summaries[run_id] = Path(SUMMARY_DIR) / f"{run_id}.json"
+            atomic_write_json(out_dir / summaries[run_id], run_summary(run, portable))
+    runs = tables.Runs(summaries, status, results, members(cfg))
     done = sum(1 for i in planned if i in results)
     md = [f"# Reproduction report `{cfg.name}`", "",
           f"{done} of {len(planned)} runs finished; built in {seconds / 60:.1f} min. AP in %, Chamfer AP at "
-          "0.5 / 1.0 / 1.5 m (mapping.eval.chamfer_ap), on the synthetic world. Each row links to the run "
-          "folder it reads; the last section gives every run's command. Preset: `preset.yaml`."
-          + _cards(planned, results), ""]  # fmt: skip
+          "0.5 / 1.0 / 1.5 m (mapping.eval.chamfer_ap), on the synthetic world. Each row links to the summary "
+          f"of the run it reads (its report.json or label_eval.json: `{SUMMARY_DIR}/<run>.json` or the committed "
+          "summary folder); the last section gives every run's command, run in the repository root "
+          "(`$PMT_DATA_ROOT`: the data root, `$REPORT_RUNS_DIR`: report.runs_dir, where they lie outside it). "
+          "Preset: `preset.yaml`." + _cards(planned, results), ""]  # fmt: skip
     if cfg.intro:
         md += [cfg.intro.strip(), ""]
     if cfg.tab1:
@@ -126,18 +156,18 @@ def write_report(cfg: ReportConfig, planned: dict[str, PlannedRun], outcomes: di
                tables.tab_boundary(cfg.tab_boundary, runs), ""]  # fmt: skip
     if cfg.claims:
         md += ["## Claims", "", CLAIMS_RULE, "", tab_claims(cfg.claims, runs, cfg.tab1_split, cfg.fig5_split), ""]
-    commands = {i: _portable(_command_text(r, planned), cfg) for i, r in planned.items()}
+    commands = {i: _command_text(r, planned, portable) for i, r in planned.items()}
     md += _missing_section(cfg, planned, outcomes, commands)
     md += ["## Runs", "", tables.tab_runs(planned, runs, commands), ""]
     atomic_write_bytes(out_dir / "README.md", "\n".join(md).encode())
     atomic_write_json(out_dir / "runs.json", {
-        i: {"script": r.script, "folder": _portable(str(r.folder), cfg), "status": status[i],
-            "overrides": [_portable(o, cfg) for o in r.overrides],
-            "command": commands[i], "seconds": outcomes[i].seconds}
+        i: {"script": r.script, "folder": portable.text(str(r.folder)), "status": status[i],
+            "overrides": portable.value(list(r.overrides)), "command": commands[i], "seconds": outcomes[i].seconds,
+            "summary": summaries[i].as_posix() if i in summaries else None}
         for i, r in planned.items()
     })  # fmt: skip
-    preset = _portable(OmegaConf.to_yaml(OmegaConf.structured(dataclasses.asdict(cfg))), cfg)
-    atomic_write_bytes(out_dir / "preset.yaml", preset.encode())
+    preset = OmegaConf.to_yaml(OmegaConf.structured(dataclasses.asdict(cfg)))
+    atomic_write_bytes(out_dir / "preset.yaml", portable.text(preset).encode())
     return out_dir / "README.md"
 
 
@@ -209,8 +239,7 @@ def missing_stores(planned: dict[str, PlannedRun], data_root: str | None) -> dic
 
 def _data_root(cfg: ReportConfig) -> str | None:
     """The data_root= of the preset's common overrides (summaries write paths under it relative to it)."""
-    roots = [o.split("=", 1)[1] for o in cfg.common if o.startswith("data_root=")]
-    return roots[-1] if roots else None
+    return data_root_of(cfg.common)
 
 
 def build_report(cfg: ReportConfig, runs_root: str | Path, out_dir: str | Path,
@@ -229,7 +258,7 @@ def build_report(cfg: ReportConfig, runs_root: str | Path, out_dir: str | Path,
 
     outcomes = execute(planned, cfg.run_missing, cfg.timeout_s, log, cfg.parallel, deadline_s=cfg.deadline_s,
                        on_finish=summarise, unavailable=missing_stores(planned, _data_root(cfg)))  # fmt: skip
-    path = write_report(cfg, planned, outcomes, Path(out_dir), time.perf_counter() - t0)
+    path = write_report(cfg, planned, outcomes, Path(out_dir), time.perf_counter() - t0, Path(runs_root))
     bad = {i: o for i, o in outcomes.items() if o.status in NOT_AVAILABLE}
     for i, o in bad.items():
         log(f"[report] {i}: {o.status}: {o.message}")

@@ -47,7 +47,9 @@ def label_stores(data_root: str | Path) -> list[Path]:
 def _weights_only(path: Path) -> bytes:
     import torch  # noqa: PLC0415
 
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own checkpoint
+    from mapping.data.checkpoint import load_checkpoint  # noqa: PLC0415
+
+    ckpt = load_checkpoint(path, "report transfer (a finished run's weights)")
     if not isinstance(ckpt, Mapping) or "model" not in ckpt:
         raise DataError(f"{path}: not a training checkpoint (no 'model')")
     state = ckpt.get("state") or {}

@@ -11,6 +11,7 @@ of the same config is in its log dir.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -65,7 +66,10 @@ def train(run: RunConfig, overrides: Sequence[str] = ()) -> RunReport:
     from mapping.data.source import open_source  # noqa: PLC0415 (heavy: warp, simulator)
     from mapping.train import ddp  # noqa: PLC0415
     from mapping.train.run import build_trainer  # noqa: PLC0415
+    from mapping.train.rundir import RunLock  # noqa: PLC0415
 
+    if run.train.log_dir and os.environ.get("RANK", "0") == "0":  # a run folder in use: fail before any work
+        RunLock.check(run.train.log_dir)
     if run.semisup is not None and not run.train.init_from:  # +exp=semisup: pre-train first, or reuse that run
         init = pretrained_checkpoint(run, overrides)
         run = replace(run, train=replace(run.train, init_from=init),

@@ -15,21 +15,25 @@ boundary collapse; scripts/diagnose_assignment.py measures the pull on a perfect
 
 Only labels that touch the border of the observed area (an observed cell next to an unobserved one,
 the range's own edge not counting) take a piece match: a label that ends inside the observed area is
-whole, and keeps the whole-prediction match. `fold` changes a problem's one-to-one cost table
-(so every solver path: Hungarian fast path, bound, search, CP-SAT solves the paper's program with
-the |J| = 1 variables), `unfold` reports the pairs where the piece won as one-to-many matches.
+whole, and keeps the whole-prediction match. `fold` changes a ProblemBatch's one-to-one cost table
+(so both solvers, batched and host, and every path of the host one: Hungarian fast path, bound,
+search, CP-SAT, solve the paper's program with the |J| = 1 variables);
+mapping.train.assign.matching.unfold_single_pieces reports the pairs where the piece won as
+one-to-many matches of that one label. The piece's cost is its c_o2o as a prediction (mapping.train.assign.costs.problem_batch without a split: class, point and Dice terms);
+ProblemBatch's slots only hold the pieces of predictions with 2..K of them.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mapping.train.assign import AssignmentResult
-from mapping.train.costs import AssignmentProblem
+from mapping.geometry import MaskSplit
+from mapping.train.assign.config import CostConfig
+from mapping.train.assign.costs import problem_batch
+from mapping.train.assign.problem import ProblemBatch
 
 BORDER_MARGIN_CELLS = 1  # a label point this many mask cells from a border cell touches it (resampling slack)
 
@@ -62,33 +66,33 @@ def labels_touching_border(label_points: torch.Tensor, label_classes: torch.Tens
     return border[batch, rows, cols].any(-1) & (label_classes.to(mask.device) >= 0)
 
 
-def fold(problem: AssignmentProblem, touches: np.ndarray, cut: np.ndarray) -> tuple[AssignmentProblem, np.ndarray]:
-    """The problem with the single-piece cost where it is lower, and (Q, G) bool: where it is (those pairs,
-    if matched, are one-to-many matches of one label). touches (G,): labels touching the observed border;
-    cut (Q,): predictions the mask cuts (an uncut one's single piece is the whole prediction)."""
-    q, g = problem.o2o_cost.shape
-    counts = problem.subsegment_counts()
-    single = np.flatnonzero((counts == 1) & np.asarray(cut, bool))
-    swapped = np.zeros((q, g), dtype=bool)
-    if len(single) == 0 or not np.any(touches):
-        return problem, swapped
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])  # row of each prediction's first subsegment
-    piece = problem.sub_cost[first[single]]  # (n, G)
-    cheaper = (piece < problem.o2o_cost[single]) & np.asarray(touches, bool)[None, :]
-    swapped[single] = cheaper
-    cost = np.where(swapped, problem.sub_cost[np.minimum(first, len(problem.sub_cost) - 1)], problem.o2o_cost)
-    return dataclasses.replace(problem, o2o_cost=cost), swapped
+def single_pieces(points: torch.Tensor, split: MaskSplit) -> tuple[torch.Tensor, torch.Tensor]:
+    """points (P, Q, L, 2) and their split (over points.reshape(P Q, L, 2)) -> (P, Q, L, 2) with the one observed
+    piece in place of each prediction the mask cuts into exactly one piece, and (P, Q) bool: those predictions."""
+    p, q, n = points.shape[:3]
+    one = (split.num_pieces == 1) & ~split.uncut  # (P Q,)
+    src = split.source.long()
+    take = one[src]
+    flat = points.detach().reshape(p * q, n, 2).clone()
+    flat[src[take]] = split.points[take].to(flat.dtype)
+    return flat.view(p, q, n, 2), one.view(p, q)
 
 
-def unfold(result: AssignmentResult, swapped: np.ndarray) -> AssignmentResult:
-    """One-to-one matches on swapped pairs become one-to-many matches of that one label."""
-    rows = np.flatnonzero(result.o2o >= 0)
-    hit = rows[swapped[rows, result.o2o[rows]]]
-    if len(hit) == 0:
-        return result
-    o2o = result.o2o.copy()
-    o2m = list(result.o2m)
-    for i in hit:
-        o2m[i] = (int(o2o[i]),)
-        o2o[i] = -1
-    return dataclasses.replace(result, o2o=o2o, o2m=tuple(o2m))
+def piece_costs(
+    logits: torch.Tensor, points: torch.Tensor, sample: torch.Tensor, label_classes: torch.Tensor,
+    label_points: torch.Tensor, split: MaskSplit, cfg: CostConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """(P, Q, G) c_o2o of each single-piece prediction's piece (its whole cost elsewhere) and (P, Q) bool:
+    the predictions with one piece. The arguments are problem_batch's."""
+    pieces, one = single_pieces(points, split)
+    return problem_batch(logits, pieces, sample, label_classes, label_points, None, cfg, 0).o2o_cost, one
+
+
+def fold(pb: ProblemBatch, piece_cost: torch.Tensor, one: torch.Tensor, touches: torch.Tensor,
+         sample: torch.Tensor) -> tuple[ProblemBatch, torch.Tensor]:  # fmt: skip
+    """The batch with the single-piece cost where it is lower, and (P, Q, G) bool: where it is (those pairs, if
+    matched, are one-to-many matches of one label). piece_cost, one: piece_costs'; touches (B, G): labels touching
+    their sample's observed border (labels_touching_border); sample (P,): each problem's sample."""
+    near = touches.to(pb.o2o_cost.device)[sample.to(pb.o2o_cost.device).long()]  # (P, G)
+    swapped = one[..., None] & near[:, None, :] & (piece_cost < pb.o2o_cost)
+    return dataclasses.replace(pb, o2o_cost=torch.where(swapped, piece_cost, pb.o2o_cost)), swapped
