@@ -1,6 +1,6 @@
 name: bench_gpu
 out_dir: null
-runs_dir: $PMT_DATA_ROOT/report
+runs_dir: data/report
 run_missing: false
 timeout_s: 0
 parallel: 4
@@ -8,7 +8,7 @@ common:
 - world=bench
 - device=cuda
 - recon=default
-- data_root=$PMT_DATA_ROOT
+- data_root=data
 train_common:
 - train.epochs=30
 - train.batch_size=16
