@@ -263,6 +263,14 @@ def test_bench_presets_plan_the_issue_20_report(tmp_path):
     assert planned["naive_single_s0"].deps == ("labels_single",) and planned["gt_s0"].deps == ()
     assert "train.init_from={run:multitrip_s1}/checkpoints/last.pt" in planned["semisup_f0.05_s1"].overrides
     assert "train.epochs=600" in planned["gt_f0.05_s0"].overrides  # equal steps at 5 %
+    # Fig. 7's runs build the model of the pre-training run (its checkpoint must fit) and of the GT row
+    from mapping.run_config import compose_run  # noqa: PLC0415
+
+    def model(run_id: str):
+        return compose_run([o for o in planned[run_id].overrides if "{" not in o and "data_root" not in o]).model
+
+    pre = model("multitrip_s0")
+    assert model("semisup_f0.05_s0") == pre and model("gt_steps_f1_s0") == pre and model("gt_s0") == pre
     with pytest.raises(ValueError, match="report.label_variant: preset 'bench_gpu_realistic' needs"):
         plan(_preset("bench_gpu_realistic"), tmp_path)
     real = plan(_preset("bench_gpu_realistic", "report.label_variant=['segmenter.strength=0.7']"), tmp_path, repo=tmp_path)

@@ -58,7 +58,9 @@ intro: |
   `mkdir -p .gpu .gpu_extras .bench && cp -r /work/shared/gpu/{warp,setup.sh} .gpu/ && cp -r /work/shared/gpu/{extras,setup.sh} .gpu_extras/`.
   Calls of a session, in order (data stays at PMT_DATA_ROOT=/tmp/d, outside the tree, while the machine is warm):
   1. fresh machine: `bash scripts/gpu_session.sh report_warp`, carry `[".gpu"]` only (59.3 MiB + the tree,
-     ~3.5 MiB: nothing else fits), timeout 300: unpacks warp (~1 min), prints the card and warp's version.
+     3.9 MiB after the merge of 2026-12-20: < 1 MiB to spare, so nothing else fits; check with
+     `git ls-files -z | xargs -0 du -cb | tail -1` + 62230120 <= 67108864 bytes), timeout 300: unpacks warp
+     (~1 min), prints the card and warp's version.
   2. right after (< 30 s): `bash scripts/gpu_session.sh report`, carry `[".gpu_extras", ".bench"]` (19.7 MiB +
      the tree + .bench/, the files the session's last job returned; keep the sum <= 64 MiB: `du -cb .gpu_extras
      .bench | tail -1`), timeout 600. It runs prepare (world, segmentations when a label run is next), unpack
@@ -142,6 +144,10 @@ fig7:
   fractions: [0.05, 0.1, 0.25, 0.5, 1.0]
   pretrain: multitrip
   gt_full_run: gt
+  # the recipe of the pre-training and GT rows (+exp=demo: the tiny model, 30 queries): a fine-tuning run must
+  # build the model its checkpoint holds (the schema's default model does not fit; the session test found it)
+  semisup: ["+exp=[demo,semisup]"]
+  gt_only: ["+exp=[demo,gt_fraction]"]
   base_epochs: 30  # each fine-tuning / GT-only run: round(30 / fraction) epochs, about the steps of a full run
   scale_epochs: true
   base_checkpoint_every: 5

@@ -238,9 +238,9 @@ fig7:
   - 1.0
   pretrain: multitrip
   semisup:
-  - +exp=semisup
+  - +exp=[demo,semisup]
   gt_only:
-  - +exp=gt_fraction
+  - +exp=[demo,gt_fraction]
   gt_full_run: gt
   base_epochs: 30
   scale_epochs: true
@@ -438,8 +438,10 @@ intro: "The paper's claims at benchmark scale (issue 20): world=bench (24 train 
   \ && cp -r /work/shared/gpu/{warp,setup.sh} .gpu/ && cp -r /work/shared/gpu/{extras,setup.sh}\
   \ .gpu_extras/`.\nCalls of a session, in order (data stays at PMT_DATA_ROOT=/tmp/d,\
   \ outside the tree, while the machine is warm):\n1. fresh machine: `bash scripts/gpu_session.sh\
-  \ report_warp`, carry `[\".gpu\"]` only (59.3 MiB + the tree,\n   ~3.5 MiB: nothing\
-  \ else fits), timeout 300: unpacks warp (~1 min), prints the card and warp's version.\n\
+  \ report_warp`, carry `[\".gpu\"]` only (59.3 MiB + the tree,\n   3.9 MiB after\
+  \ the merge of 2026-12-20: < 1 MiB to spare, so nothing else fits; check with\n\
+  \   `git ls-files -z | xargs -0 du -cb | tail -1` + 62230120 <= 67108864 bytes),\
+  \ timeout 300: unpacks warp\n   (~1 min), prints the card and warp's version.\n\
   2. right after (< 30 s): `bash scripts/gpu_session.sh report`, carry `[\".gpu_extras\"\
   , \".bench\"]` (19.7 MiB +\n   the tree + .bench/, the files the session's last\
   \ job returned; keep the sum <= 64 MiB: `du -cb .gpu_extras\n   .bench | tail -1`),\
