@@ -20,6 +20,8 @@ from mapping.train.assign import program as lp
 from mapping.train.assign import AssignConfig, AssignmentProblem, CostConfig, SolveStatus, assign, assign_batch
 from mapping.train.assign.costs import build_problem, build_problems, element_costs, overlap_distance, pad_labels
 from mapping.train.assign.matching import HungarianAssigner, MaskAwareAssigner, hungarian_match
+from mapping.train.assign.masked_o2o import labels_touching_border
+from tests.test_masked_o2o import fold_reference, unfold_reference
 
 L = 20
 COST = CostConfig(dice_shape=(16, 8))  # small rasters: warp's CPU backend is serial
@@ -142,24 +144,41 @@ def test_build_problems_equal_the_cost_definitions_per_problem(device, rng):
         assert plain[k].sub_owner.size == 0
 
 
-@pytest.mark.parametrize("solver", ["host", "batched"])
-def test_mask_aware_assigner_equals_per_sample_reference(rng, solver):
-    cfg = AssignConfig(cost=COST, num_threads=1, solver=solver, workers=0)
+@pytest.mark.parametrize("solver,single_piece", [("host", False), ("batched", False), ("host", True), ("batched", True)])
+def test_mask_aware_assigner_equals_per_sample_reference(rng, solver, single_piece):
+    cfg = AssignConfig(cost=COST, num_threads=1, solver=solver, workers=0, single_piece_o2m=single_piece)
+    pieces = 0
     for _ in range(2):
         logits, points, labels, masks = _case(rng)
-        matchings = MaskAwareAssigner(cfg)(_outputs(logits, points), _Batch(labels, masks))
+        batch = _Batch(labels, masks)
+        matchings = MaskAwareAssigner(cfg)(_outputs(logits, points), batch)
+        touches = labels_touching_border(batch.label_points, batch.label_classes, masks).numpy()
         statuses = set()
         for layer in range(logits.shape[0]):
             for s in range(logits.shape[1]):
                 split = _split_one(points[layer, s], logits[layer, s], masks[s])
                 problem = build_problem(logits[layer, s], points[layer, s], *labels[s], split, cfg.cost)
-                ref = assign(problem, cfg)
+                if single_piece:  # the paper's |S| = |J| = 1 matches: fold, solve, unfold (assign.masked_o2o)
+                    counts = split.num_pieces.numpy()
+                    single = (counts == 1) & ~split.uncut.numpy()
+                    piece_cost = np.zeros_like(problem.o2o_cost)
+                    if single.any() and problem.num_labels:  # each single piece costed as a prediction
+                        rows = torch.from_numpy((np.cumsum(counts) - counts)[single])
+                        piece_cost[single] = element_costs(logits[layer, s][torch.from_numpy(single)], split.points[rows],
+                                                           *labels[s], cfg.cost).double().numpy()  # fmt: skip
+                    folded, swapped = fold_reference(problem, piece_cost, single, touches[s][: problem.num_labels])
+                    ref = unfold_reference(assign(folded, cfg), swapped)
+                    pieces += sum(len(g) == 1 and o < 0 for g, o in zip(ref.o2m, ref.o2o))
+                else:
+                    ref = assign(problem, cfg)
                 got = matchings[layer][s]
                 assert got.result.cost == pytest.approx(ref.cost, abs=1e-3)  # see _assert_same_problem
                 assert got.result.status == ref.status and len(got.result.unassigned) == len(ref.unassigned)
                 assert np.array_equal(got.fully_masked, split.num_pieces.numpy() == 0)
+                assert [len(g) for g in got.result.o2m] == [len(g) for g in ref.o2m]
                 statuses.add(ref.status)
         assert SolveStatus.EMPTY in statuses and len(statuses) >= 2
+    assert (pieces > 0) == single_piece  # the case has single-piece matches, and only with the switch on
 
 
 def test_hungarian_assigner_equals_per_sample_matching(rng):

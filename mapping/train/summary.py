@@ -18,7 +18,7 @@ import os
 import shlex
 from pathlib import Path
 
-from mapping.train.trainer import RunReport
+from mapping.train.run_report import RunReport
 
 
 def shown_path(path: str | Path, cwd: str | Path | None = None) -> str:
@@ -38,8 +38,8 @@ def run_summary(report: RunReport, log_dir: str | Path | None, cwd: str | Path |
              f"on {report.device} x {report.world_size}"]  # fmt: skip
     if report.evals:
         last = report.evals[-1]
-        lines += [f"validation (epoch {last['epoch']}, step {last['step']}, {report.val_samples} samples):",
-                  last["markdown"].rstrip("\n")]  # fmt: skip
+        lines += [f"validation (epoch {last.epoch}, step {last.step}, {report.val_samples} samples):",
+                  last.markdown.rstrip("\n")]  # fmt: skip
     else:
         lines.append("no validation split: no AP")
     if log_dir is None:

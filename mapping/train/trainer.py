@@ -32,7 +32,7 @@ import math
 import statistics
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -40,8 +40,9 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from mapping.data.checkpoint import load_checkpoint, require_fields
-from mapping.data.io import atomic_write_bytes, atomic_write_json, remove_stale_temporaries
+from mapping.data.io import DataError, atomic_write_bytes, atomic_write_json, remove_stale_temporaries
 from mapping.eval.chamfer_ap import ChamferApResult, markdown_table
+from mapping.eval.lengths import LengthStats, length_stats
 from mapping.model.model import MapModel
 from mapping.train import accelerate, ddp
 from mapping.train.config import RESUME_FORCE, TrainConfig
@@ -51,6 +52,7 @@ from mapping.train.evaluation import evaluate, mean_ap_summary, predict
 from mapping.train.losses import Losses, MapCriterion
 from mapping.train.assign.matching import Assigner
 from mapping.train.progress import bar_and_logs
+from mapping.train.run_report import EpochRecord, EvalEntry, RunReport
 from mapping.train.rundir import RunLock
 from mapping.train.semisup import RESUME_NEUTRAL_KEYS, check_fits, checkpoint_steps, config_differences
 from mapping.train.semisup import load_pretrained_weights
@@ -86,42 +88,22 @@ def lr_factor(step: int, total_steps: int, cfg: TrainConfig) -> float:
 class TrainState:
     epoch: int = 0  # completed epochs
     step: int = 0  # optimiser steps taken
-    history: list[dict] = field(default_factory=list)  # per epoch: epoch, step, mean losses
-    evals: list[dict] = field(default_factory=list)  # per evaluation: epoch, step, results
+    history: list[EpochRecord] = field(default_factory=list)
+    evals: list[EvalEntry] = field(default_factory=list)
 
+    def to_json(self) -> dict:
+        """Plain JSON types only (a checkpoint stays loadable without pickled classes)."""
+        return {"epoch": self.epoch, "step": self.step, "history": [h.to_json() for h in self.history],
+                "evals": [e.to_json() for e in self.evals]}
 
-@dataclass(frozen=True)
-class RunReport:
-    name: str
-    device: str
-    world_size: int
-    epochs: int  # completed
-    steps: int
-    train_samples: int
-    val_samples: int
-    seconds: float  # wall clock of this process's fit() (a resumed run counts its part)
-    step_seconds_median: float  # one optimiser step incl. assignment, without data loading
-    data_seconds_median: float  # waiting for the next batch
-    losses: dict[str, float]  # last epoch's mean of each term
-    history: list[dict]
-    evals: list[dict]
-
-    def markdown(self) -> str:
-        lines = [
-            f"# Training run `{self.name}`",
-            "",
-            f"- device: {self.device} x {self.world_size} process(es)",
-            f"- epochs {self.epochs}, optimiser steps {self.steps}, train samples {self.train_samples}, "
-            f"val samples {self.val_samples}",
-            f"- wall clock {self.seconds:.1f} s; median step {self.step_seconds_median * 1e3:.0f} ms "
-            f"(+ {self.data_seconds_median * 1e3:.0f} ms data)",
-            "- last epoch losses: " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(self.losses.items()) if "." not in k),
-            "",
-        ]
-        if self.evals:
-            last = self.evals[-1]
-            lines += [f"## Validation AP (epoch {last['epoch']}, step {last['step']})", "", last["markdown"]]
-        return "\n".join(lines) + "\n"
+    @staticmethod
+    def from_json(d: dict, where: str = "state") -> "TrainState":
+        try:
+            return TrainState(int(d["epoch"]), int(d["step"]),
+                              [EpochRecord.from_json(h, f"{where}.history[{i}]") for i, h in enumerate(d["history"])],
+                              [EvalEntry.from_json(e, f"{where}.evals[{i}]") for i, e in enumerate(d["evals"])])
+        except (KeyError, TypeError) as e:
+            raise DataError(f"{where}: not a training state (missing field {e!r})") from e
 
 
 class ResumeConfigError(ValueError):
@@ -173,7 +155,7 @@ class Trainer:
         self.net = ddp.wrap(self.model, ctx, device, find_unused=unused)
         self.criterion = MapCriterion(cfg.loss, ddp.reduce_mean if ctx.distributed else None)
         self.train_set, self.val_set, self.val_gt, self.val_masks = train_set, val_set, val_gt, val_masks
-        self.val_labels = val_labels  # token -> pseudo-label VectorMap of validation samples (figures only)
+        self.val_labels = val_labels  # token -> pseudo-label VectorMap of validation samples: figures, length diagnostics
         self._bar = None  # the run's progress bar while fit() runs
         pin = device.type == "cuda"
         n = train_set.cfg.num_workers
@@ -323,14 +305,18 @@ class Trainer:
 
     def evaluate(self) -> list[ChamferApResult]:
         """Chamfer AP of the current model on the validation set (rank 0; others get [])."""
+        return self._evaluate()[0]
+
+    def _evaluate(self) -> tuple[list[ChamferApResult], LengthStats | None]:
+        """AP and the per-class length diagnostics (mapping.eval.lengths) from one pass of predictions."""
         if self.val_set is None or not self.ctx.is_main:
-            return []
+            return [], None
         workers = self.val_set.cfg.num_workers
         loader = DataLoader(self.val_set, batch_size=self.cfg.eval_batch_size, collate_fn=collate, num_workers=workers)
         preds = predict(self.model, loader, self.device, self.cfg.eval_max_predictions, self.amp, self.cfg.progress)
         gt = self.val_gt if self.val_gt is not None else {k.sample.token: k.sample.map_ego for k in self.val_set.frames}
         self._log_figures(preds, gt)
-        return evaluate(preds, gt, self.val_masks)
+        return evaluate(preds, gt, self.val_masks), length_stats(preds, gt, self.val_masks, self.val_labels)
 
     def _log_figures(self, preds: dict, gt: dict) -> None:
         """train.eval_figures validation samples (the same at every evaluation) to TensorBoard."""
@@ -344,23 +330,20 @@ class Trainer:
         title = f"{self.cfg.name}, epoch {self.state.epoch}, step {self.state.step}"
         self.writer.add_figure("val/predictions", qualitative_figure(samples, title=title), self.state.step)
 
-    def _record_eval(self, results: list[ChamferApResult], final: bool = False) -> None:
+    def _record_eval(self, results: list[ChamferApResult], lengths: LengthStats | None = None,
+                     final: bool = False) -> None:
         """Keep an evaluation in the run's state; logs its table (the final one: one line, the run's summary
         prints the table once: mapping.train.summary)."""
         if not results:
             return
-        entry = {
-            "epoch": self.state.epoch,
-            "step": self.state.step,
-            "results": [r.to_dict() for r in results],
-            "markdown": markdown_table(results, per_threshold=True),
-        }
+        entry = EvalEntry(self.state.epoch, self.state.step, tuple(results),
+                          markdown_table(results, per_threshold=True), lengths)  # fmt: skip
         self.state.evals.append(entry)
         if final:
             log.info("epoch %d validation mAP %s", self.state.epoch,
                      ", ".join(f"{r.mode} {100 * r.mean_ap:.1f} %" for r in results))  # fmt: skip
         else:
-            log.info("epoch %d validation AP\n%s", self.state.epoch, entry["markdown"])
+            log.info("epoch %d validation AP\n%s", self.state.epoch, entry.markdown)
         if self.writer is not None:
             for k, v in mean_ap_summary(results).items():
                 self.writer.add_scalar(f"val/{k}", v, self.state.step)
@@ -378,11 +361,11 @@ class Trainer:
                           desc=f"train {self.cfg.name}", unit="step") as self._bar:  # fmt: skip
             self._train_epochs()
         self._bar = None
-        self._record_eval(self.evaluate(), final=True)
+        self._record_eval(*self._evaluate(), final=True)
         ddp.barrier(self.ctx)
         report = self.report(time.perf_counter() - t0)
         if self.ctx.is_main and self.log_dir is not None:
-            atomic_write_json(self.log_dir / "report.json", {**asdict(report), "config": self.config})
+            atomic_write_json(self.log_dir / "report.json", report.to_json())
             atomic_write_bytes(self.log_dir / "report.md", report.markdown().encode())
         return report
 
@@ -393,10 +376,10 @@ class Trainer:
             finished = self.state.step >= (epoch + 1) * len(self.loader)  # False: stopped by max_steps
             if finished:
                 self.state.epoch += 1
-                self.state.history.append({"epoch": self.state.epoch, "step": self.state.step, "losses": means})
+                self.state.history.append(EpochRecord(self.state.epoch, self.state.step, means))
             last = self._done()
             if self.cfg.eval_every and finished and self.state.epoch % self.cfg.eval_every == 0 and not last:
-                self._record_eval(self.evaluate())
+                self._record_eval(*self._evaluate())
                 ddp.barrier(self.ctx)
             if last or (finished and self.state.epoch % self.cfg.checkpoint_every == 0):
                 self._checkpoint(epoch_file=finished)
@@ -414,9 +397,10 @@ class Trainer:
             seconds=seconds,
             step_seconds_median=med(self._step_times),
             data_seconds_median=med(self._data_times),
-            losses=self.state.history[-1]["losses"] if self.state.history else {},
-            history=list(self.state.history),
-            evals=list(self.state.evals),
+            losses=self.state.history[-1].losses if self.state.history else {},
+            history=tuple(self.state.history),
+            evals=tuple(self.state.evals),
+            config=self.config,
         )
 
     # ------------------------------------------------------------------ checkpoints
@@ -427,7 +411,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
-            "state": asdict(self.state),
+            "state": self.state.to_json(),
             "rng": {
                 "torch": torch.get_rng_state(),
                 "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
@@ -466,7 +450,7 @@ class Trainer:
             self.optimizer.load_state_dict(ckpt["optimizer"])
             self.scheduler.load_state_dict(ckpt["scheduler"])
             self.scaler.load_state_dict(ckpt["scaler"])
-            self.state = TrainState(**ckpt["state"])
+            self.state = TrainState.from_json(ckpt["state"], f"{path}: state")
             torch.set_rng_state(ckpt["rng"]["torch"].cpu())
             if ckpt["rng"]["cuda"] and torch.cuda.is_available():
                 torch.cuda.set_rng_state_all([s.cpu() for s in ckpt["rng"]["cuda"]])

@@ -65,6 +65,10 @@ class AssignConfig:
     batched_subsets: int = 8  # batched: combinations of up to this many subsets that can beat the bound (2^n - 1)
     # processes for the problems the batched solver leaves to the host path (exact search, CP-SAT); 0: this one
     workers: int = 2
+    # a prediction with one observed piece may take a label touching the observed border through that piece
+    # as a one-to-many match (the paper's |S| = |J| = 1; no point L1): mapping.train.assign.masked_o2o. False:
+    # the former program, where such a prediction is matched whole and its point L1 shrinks it onto the piece
+    single_piece_o2m: bool = True
 
     def __post_init__(self) -> None:
         if not self.cost_scale > 0:

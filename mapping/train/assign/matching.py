@@ -36,6 +36,7 @@ from mapping.model.model import MapOutputs
 from mapping.train.assign.batched import STATUSES, BatchSolution, solve_batch, unsupported
 from mapping.train.assign.config import AssignConfig, CostConfig
 from mapping.train.assign.costs import element_costs, problem_batch
+from mapping.train.assign import masked_o2o
 from mapping.train.assign.hybrid import AssignmentResult, SolveStatus, assign, assign_batch
 from mapping.train.assign.problem import ProblemBatch
 from mapping.train.assign.program import Deadline
@@ -124,6 +125,20 @@ class Matchings:
                 cost[layer, b], status[layer, b] = r.cost, _CODE[r.status]
         t = lambda a: torch.from_numpy(a).to(device)  # noqa: E731
         return Matchings(t(o2o), t(o2m), t(assigned), t(masked), t(unassigned), t(cost), t(status))
+
+
+def unfold_single_pieces(m: Matchings, swapped: torch.Tensor) -> Matchings:
+    """One-to-one matches on the pairs masked_o2o.fold swapped ((P, Q, G), P = layers x B problems, layer-major)
+    become one-to-many matches of that one label (slot 0); the labels each prediction takes, the costs and the
+    statuses are unchanged."""
+    layers, bsz, q = m.o2o.shape
+    if m.o2m.shape[-1] == 0 or swapped.shape[-1] == 0:
+        return m
+    sw = swapped.view(layers, bsz, q, -1)
+    hit = (m.o2o >= 0) & torch.gather(sw, 3, m.o2o.clamp(min=0)[..., None])[..., 0]
+    o2m = m.o2m.clone()
+    o2m[..., 0] = torch.where(hit, m.o2o, o2m[..., 0])
+    return dataclasses.replace(m, o2o=torch.where(hit, torch.full_like(m.o2o, -1), m.o2o), o2m=o2m)
 
 
 class Assigner(Protocol):
@@ -290,14 +305,24 @@ class MaskAwareAssigner:
         logits, points, sample, split = self.split(outputs, batch)
         k = self.cfg.max_subset_size
         pb = problem_batch(logits, points, sample, batch.label_classes, batch.label_points, split, self.cfg.cost, k)
-        layers, bsz, g = outputs.num_layers, batch.size, batch.label_classes.shape[1]
+        swapped = None
+        if self.cfg.single_piece_o2m:  # masked_o2o: one observed piece may take one border label, no point L1
+            piece, one = masked_o2o.piece_costs(logits, points, sample, batch.label_classes, batch.label_points,
+                                                split, self.cfg.cost)  # fmt: skip
+            touches = masked_o2o.labels_touching_border(batch.label_points, batch.label_classes, batch.bev_mask)
+            pb, swapped = masked_o2o.fold(pb, piece, one, touches, sample)
+        matchings = self._solve(pb, outputs.num_layers, batch.size, batch.label_classes.shape[1], points.device)
+        return unfold_single_pieces(matchings, swapped) if swapped is not None else matchings
+
+    def _solve(self, pb: ProblemBatch, layers: int, bsz: int, g: int, device: torch.device) -> Matchings:
+        k = self.cfg.max_subset_size
         deadline = Deadline.after(self.cfg.time_limit_s)  # the programs' solve, host fallback included
         if self.solver == "host":
             results = assign_batch(pb.to_problems(), self.cfg, self._threads, deadline)
             masked = (pb.sub_count == 0).cpu().numpy()
             nested = [[Matching(results[layer * bsz + b], masked[layer * bsz + b]) for b in range(bsz)]
                       for layer in range(layers)]  # fmt: skip
-            return Matchings.from_results(nested, g, k, points.device)
+            return Matchings.from_results(nested, g, k, device)
         sol = solve_batch(pb, self.cfg)
         left = torch.nonzero(sol.needs_host).flatten().tolist()  # synchronises: which problems are left
         if left:
