@@ -22,7 +22,7 @@ T = TypeVar("T")
 GROUP_SCHEMAS: dict[str, str] = {
     "world": "mapping.data.synthetic.config:WorldConfig",
     "segmenter": "mapping.semantics.segmenters:SegmenterConfig",
-    "nuscenes": "mapping.data.nuscenes:NuScenesConfig",
+    "nuscenes": "mapping.data.nuscenes.adapter:NuScenesConfig",
     "source": "mapping.data.source:SourceConfig",
     "maptr": "mapping.labels.export_maptr:MaptrExportConfig",
     "post": "mapping.labels.post:PostConfig",

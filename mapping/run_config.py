@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from engine.recon.config import ReconConfig
 from mapping.configs import register_configs, to_dataclass
-from mapping.data.nuscenes import NuScenesConfig
+from mapping.data.nuscenes.adapter import NuScenesConfig
 from mapping.data.source import SourceConfig
 from mapping.data.synthetic.config import WorldConfig
 from mapping.labels.pipeline import LabelsConfig

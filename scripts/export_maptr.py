@@ -18,7 +18,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from mapping.configs import register_configs, to_dataclass
-from mapping.data.nuscenes import NuScenesConfig
+from mapping.data.nuscenes.adapter import NuScenesConfig
 from mapping.labels.export_maptr import MaptrExportConfig, export_gt, export_pseudo_labels, maptr_infos
 from mapping.labels.store import LabelStore
 
@@ -54,7 +54,7 @@ def check_groups(cfg: DictConfig) -> None:
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from mapping.data.nuscenes_store import NuScenesStore  # noqa: PLC0415 (needs the devkit extra)
+    from mapping.data.nuscenes.store import NuScenesStore  # noqa: PLC0415 (needs the devkit extra)
 
     check_groups(cfg)
     OmegaConf.resolve(cfg)

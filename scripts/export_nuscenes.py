@@ -15,7 +15,7 @@ import hydra
 from omegaconf import DictConfig
 
 from mapping.configs import register_configs, to_dataclass
-from mapping.data.nuscenes_export import export_world
+from mapping.data.nuscenes.export import export_world
 from mapping.data.simulate import simulate_world, world_dir
 from mapping.data.synthetic import WorldConfig
 

@@ -10,11 +10,11 @@ import shapely
 from hydra import compose, initialize_config_dir
 
 from mapping.configs import register_configs, to_dataclass
-from mapping.data.nuscenes_export import export_world
+from mapping.data.nuscenes.export import export_world
 from mapping.data.simulate import simulate_world
 from mapping.data.store import WorldStore
 from mapping.conventions import BEV, MapClass
-from mapping.data.nuscenes_map import BOUNDARY_INSET_M
+from mapping.data.nuscenes.maps import BOUNDARY_INSET_M
 from mapping.data.records import VectorMap
 from mapping.data.synthetic import LocationScene, WorldConfig, build_location, gt_in_ego, planar_pose
 

@@ -9,7 +9,7 @@ from shapely import affinity
 
 from mapping.conventions import BEV, MAP_CLASS_NAMES, MapClass, pseudo_label_grid
 from mapping.data.io import DataError, read_image
-from mapping.data.nuscenes_format import matrix_to_quat
+from mapping.data.nuscenes.format import matrix_to_quat
 from mapping.data.records import MapElement, VectorMap
 from mapping.labels.export_maptr import (
     MaptrExportConfig, annotation_from_vectors, canvas_centres, export_pseudo_labels, mask_to_canvas, maptr_from_ego,
@@ -166,7 +166,7 @@ def test_config_checks():
 def nusc_set(tmp_path_factory):
     pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit extra not installed")
     from _nuscenes_fixtures import export_tiny
-    from mapping.data.nuscenes import NuScenesAdapter, NuScenesConfig
+    from mapping.data.nuscenes.adapter import NuScenesAdapter, NuScenesConfig
 
     ex = export_tiny(tmp_path_factory.mktemp("nusc"))
     return ex, NuScenesAdapter(NuScenesConfig(dataroot=str(ex.root)))
@@ -177,7 +177,7 @@ def test_infos_from_devkit_and_gt_paths_agree(nusc_set, tmp_path):
     lands on the GT that MapTR's rules give directly in the map frame."""
     from _nuscenes_fixtures import dense
     from mapping.labels.export_maptr import export_gt, maptr_infos
-    from mapping.data.nuscenes_map import BOUNDARY_INSET_M
+    from mapping.data.nuscenes.maps import BOUNDARY_INSET_M
 
     ex, ad = nusc_set
     cfg = MaptrExportConfig(data_prefix=str(ad.root))

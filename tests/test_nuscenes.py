@@ -17,8 +17,8 @@ from engine.recon.field import group_trips  # noqa: E402
 from mapping.conventions import BEV, MapClass  # noqa: E402
 from mapping.data.io import DataError, read_array  # noqa: E402
 from mapping.data.lidar import read_frame_lidar  # noqa: E402
-from mapping.data.nuscenes import NuScenesAdapter, NuScenesConfig  # noqa: E402
-from mapping.data.nuscenes_format import matrix_to_quat, pose_matrix, quat_to_matrix, read_scene_list  # noqa: E402
+from mapping.data.nuscenes.adapter import NuScenesAdapter, NuScenesConfig  # noqa: E402
+from mapping.data.nuscenes.format import matrix_to_quat, pose_matrix, quat_to_matrix, read_scene_list  # noqa: E402
 from mapping.data.store import read_trip_json, write_trip_json  # noqa: E402
 from mapping.data.synthetic import gt_in_ego  # noqa: E402
 

@@ -20,8 +20,8 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from _nuscenes_fixtures import export_tiny  # noqa: E402
 from engine.recon.config import ReconConfig  # noqa: E402
 from mapping.configs import register_configs, to_dataclass  # noqa: E402
-from mapping.data.nuscenes import NuScenesConfig  # noqa: E402
-from mapping.data.nuscenes_store import NuScenesStore  # noqa: E402
+from mapping.data.nuscenes.adapter import NuScenesConfig  # noqa: E402
+from mapping.data.nuscenes.store import NuScenesStore  # noqa: E402
 from mapping.labels.api import make_labels  # noqa: E402
 from mapping.labels.export_maptr import read_info_file  # noqa: E402
 from mapping.labels.pipeline import make_pseudolabels  # noqa: E402

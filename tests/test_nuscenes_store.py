@@ -18,8 +18,8 @@ from engine.recon.config import ReconConfig  # noqa: E402
 from engine.recon.views import resize_view  # noqa: E402
 from mapping.data.io import DataError, read_array  # noqa: E402
 from mapping.data.lidar import ground_mask, read_frame_lidar  # noqa: E402
-from mapping.data.nuscenes import NuScenesConfig  # noqa: E402
-from mapping.data.nuscenes_store import NuScenesStore  # noqa: E402
+from mapping.data.nuscenes.adapter import NuScenesConfig  # noqa: E402
+from mapping.data.nuscenes.store import NuScenesStore  # noqa: E402
 from mapping.data.source import DataStore, SourceConfig  # noqa: E402
 from mapping.labels.reconstruct import load_lidar, load_views  # noqa: E402
 from mapping.labels.segment_cache import segment_trip  # noqa: E402

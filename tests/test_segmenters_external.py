@@ -263,7 +263,7 @@ def test_configs_compose():
 
     from _nuscenes_fixtures import CONF
     from mapping.configs import register_configs, to_dataclass
-    from mapping.data.nuscenes import NuScenesConfig
+    from mapping.data.nuscenes.adapter import NuScenesConfig
 
     register_configs()
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):

@@ -1,5 +1,5 @@
 # Precomputed fine-label PNGs (Vistas v2 ids): <label_dir>/<image path>.png, e.g. from an
-# offline segmentation run, or the true labels written by mapping.data.nuscenes_export.
+# offline segmentation run, or the true labels written by mapping.data.nuscenes.export.
 defaults:
   - segmenter_schema
   - _self_

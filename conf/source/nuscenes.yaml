@@ -1,5 +1,5 @@
 # @package _global_
-# The data of a run: a nuScenes dataset (mapping.data.nuscenes_store.NuScenesStore, extra `nuscenes`):
+# The data of a run: a nuScenes dataset (mapping.data.nuscenes.store.NuScenesStore, extra `nuscenes`):
 #   python scripts/make_pseudolabels.py source=nuscenes nuscenes.dataroot=/data/nuscenes \
 #       nuscenes.train_scenes=geo_train.txt nuscenes.val_scenes=geo_val.txt segmenter=mask2former segmenter.model=...
 # Adds the `nuscenes` group (conf/nuscenes/default.yaml) and the input sizes of the reference:

@@ -5,7 +5,7 @@ ask of their data; two classes implement it:
 
 - mapping.data.store.WorldStore: a simulated synthetic world folder (source=synthetic,
   the `world` group; simulated on first use);
-- mapping.data.nuscenes_store.NuScenesStore: a nuScenes download read through
+- mapping.data.nuscenes.store.NuScenesStore: a nuScenes download read through
   nuscenes-devkit (source=nuscenes, the `nuscenes` group).
 
 Conventions are those of mapping.data.records: file references are relative to `root`,
@@ -28,7 +28,7 @@ from mapping.data.provenance import Provenance
 from mapping.data.records import Frame, Location, Sample, Trip
 
 if TYPE_CHECKING:
-    from mapping.data.nuscenes import NuScenesConfig
+    from mapping.data.nuscenes.adapter import NuScenesConfig
     from mapping.data.synthetic.config import WorldConfig
 
 SOURCES = ("synthetic", "nuscenes")
@@ -92,7 +92,7 @@ def open_source(source: SourceConfig, data_root: str | Path, *, world: WorldConf
     if source.kind == "nuscenes":
         if nuscenes is None:
             raise ValueError("source=nuscenes needs the nuscenes config group (conf/source/nuscenes.yaml adds it)")
-        from mapping.data.nuscenes_store import NuScenesStore  # noqa: PLC0415 (needs the devkit extra)
+        from mapping.data.nuscenes.store import NuScenesStore  # noqa: PLC0415 (needs the devkit extra)
 
         return NuScenesStore.open(nuscenes, data_root)
     if world is None:

@@ -1,7 +1,7 @@
 """On-disk dataset format (synthetic worlds; the nuScenes adapter yields the same records).
 
 WorldStore reads it; it is one of the two mapping.data.source.DataStore implementations
-(the other: mapping.data.nuscenes_store.NuScenesStore).
+(the other: mapping.data.nuscenes.store.NuScenesStore).
 
 Layout under a data root::
 

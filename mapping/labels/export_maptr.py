@@ -39,8 +39,8 @@ import shapely
 
 from mapping.conventions import MAP_CLASS_NAMES, BevGrid
 from mapping.data.io import DataError, atomic_write_bytes, write_image
-from mapping.data.nuscenes_export import LIDAR_ROTATION
-from mapping.data.nuscenes_format import LIDAR, pose_matrix
+from mapping.data.nuscenes.export import LIDAR_ROTATION
+from mapping.data.nuscenes.format import LIDAR, pose_matrix
 from mapping.data.records import MapElement, VectorMap
 from mapping.data.synthetic.gt import planar_pose
 from mapping.geometry import crop_vector_map

@@ -4,7 +4,7 @@ Layout: ``<label_dir>/<image path with its suffix replaced by .png>``, where the
 path is SegmentRequest.image_path (relative to the dataset root, as records carry it):
 ``samples/CAM_FRONT/x.jpg`` -> ``<label_dir>/samples/CAM_FRONT/x.png``. Each PNG is a
 single-channel uint8 image of fine (Mapillary Vistas v2) ids of the image's size, e.g.
-written by an offline Mask2Former run or by mapping.data.nuscenes_export (true labels).
+written by an offline Mask2Former run or by mapping.data.nuscenes.export (true labels).
 """
 
 from __future__ import annotations

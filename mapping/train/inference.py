@@ -108,7 +108,7 @@ def run_config(config: dict, overrides: tuple[str, ...] = ()) -> DictConfig:
 
 def open_store(cfg: DictConfig, device: str):
     """The run's data (scripts/train.py's source choice): the synthetic world or the nuScenes dataset."""
-    from mapping.data.nuscenes import NuScenesConfig  # noqa: PLC0415
+    from mapping.data.nuscenes.adapter import NuScenesConfig  # noqa: PLC0415
     from mapping.data.source import SourceConfig, open_source  # noqa: PLC0415 (heavy: warp, simulator)
     from mapping.data.synthetic.config import WorldConfig  # noqa: PLC0415
 

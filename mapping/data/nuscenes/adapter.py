@@ -16,7 +16,7 @@
   the same cameras moved into the keyframe's ego frame (cam_to_ego composed with the ego
   motion between the image and the keyframe, as MapTR's sensor2lidar does).
 - Timestamps are seconds since the trip's first frame. Paths are relative to dataroot.
-- GT: mapping.data.nuscenes_map.MapGeometry, in the planar ego frame of each keyframe
+- GT: mapping.data.nuscenes.maps.MapGeometry, in the planar ego frame of each keyframe
   (xy translation and yaw of ego_to_world, as the synthetic GT), clipped to the BEV range.
 - Splits: scene-list text files (one scene name per line) named by config
   (train_scenes, val_scenes), e.g. the geographically disjoint split of Lilja et al.
@@ -24,7 +24,7 @@
   and val overlap geographically). Scenes in
   no list belong to no split; names in a list but not in the dataset are skipped.
 - Multi-trip groups: engine.recon.field.group_trips per map location and split.
-- What label generation and training read is mapping.data.nuscenes_store.NuScenesStore,
+- What label generation and training read is mapping.data.nuscenes.store.NuScenesStore,
   this adapter behind the DataStore protocol (its locations are these groups).
 """
 
@@ -41,8 +41,8 @@ import numpy as np
 from engine.recon.field import group_trips
 from mapping.conventions import BEV
 from mapping.data.io import DataError, confined, safe_name
-from mapping.data.nuscenes_format import CAMERAS, LIDAR, pose_matrix, read_scene_list
-from mapping.data.nuscenes_map import MapGeometry
+from mapping.data.nuscenes.format import CAMERAS, LIDAR, pose_matrix, read_scene_list
+from mapping.data.nuscenes.maps import MapGeometry
 from mapping.data.records import Camera, Frame, Sample, Trip, VectorMap
 from mapping.data.synthetic.gt import planar_pose
 

@@ -1,6 +1,6 @@
 """A nuScenes dataset as a DataStore (mapping.data.source): what label generation and training read.
 
-Built on NuScenesAdapter (mapping.data.nuscenes: scenes as trips with keyframes and sweeps,
+Built on NuScenesAdapter (mapping.data.nuscenes.adapter: scenes as trips with keyframes and sweeps,
 each image with its own ego pose, GT from the map expansion, scene-list splits, trip
 groups). What the store adds:
 
@@ -39,12 +39,12 @@ import numpy as np
 from mapping.data.io import DataError, atomic_write_json, config_hash, confined, read_json, safe_name
 from mapping.data.provenance import Provenance, check
 from mapping.data.lidar import ground_mask, read_frame_lidar
-from mapping.data.nuscenes import NuScenesAdapter, NuScenesConfig, keyframe_sample
+from mapping.data.nuscenes.adapter import NuScenesAdapter, NuScenesConfig, keyframe_sample
 from mapping.data.records import Frame, Location, Sample, Trip, VectorMap
 from mapping.data.store import vector_map_from_json, vector_map_to_json
 
 NAME_VERSION = 1
-MAP_VERSION = 1  # of the GT extraction (mapping.data.nuscenes_map); recorded in the GT cache's provenance
+MAP_VERSION = 1  # of the GT extraction (mapping.data.nuscenes.maps); recorded in the GT cache's provenance
 # NuScenesConfig fields that change what the store returns for a scene (the others: where the data is, splits, grouping)
 _CONTENT_FIELDS = ("version", "cameras", "reference_camera", "lidar", "sweeps", "max_camera_offset_s",
                    "max_lidar_offset_s", "ground_band_m", "ground_range_m", "ground_inlier_m")  # fmt: skip

@@ -36,7 +36,7 @@ import shapely
 
 from mapping.configs import to_dataclass
 from mapping.data.io import DataError, atomic_directory, atomic_write_bytes, atomic_write_json, read_array, read_image, write_image
-from mapping.data.nuscenes_format import LIDAR, MAP_MASK_RESOLUTION, MAP_NAMES, MAP_VERSION, TABLES, pose_record, token
+from mapping.data.nuscenes.format import LIDAR, MAP_MASK_RESOLUTION, MAP_NAMES, MAP_VERSION, TABLES, pose_record, token
 from mapping.data.records import Frame, Trip
 from mapping.data.store import WorldStore, vector_map_to_json
 from mapping.data.synthetic import WorldConfig, build_location, make_lidar
