@@ -22,15 +22,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
-import platform
 import statistics
-import time
 
 import cv2
 import numpy as np
 
+from benchmarks.harness import Stopwatch, device_name, write_json
 from mapping.conventions import PSEUDO_LABEL_PAD_PX, pseudo_label_grid
 from mapping.labels.post import PostConfig, StepTimes, postprocess
 from tests._bev_fixtures import make_scene
@@ -47,10 +45,10 @@ def time_config(class_map: np.ndarray, observed: np.ndarray | None, cfg: PostCon
     wall, cpu, steps, steps_cpu = [], [], {}, {}
     for _ in range(repeats):
         times = StepTimes()
-        t0, c0 = time.perf_counter(), time.process_time()
-        label = postprocess(class_map, observed, cfg, times=times)
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+        with Stopwatch() as sw:
+            label = postprocess(class_map, observed, cfg, times=times)
+        wall.append(sw.seconds)
+        cpu.append(sw.cpu_seconds)
         for name in times.seconds:
             steps.setdefault(name, []).append(times.seconds[name])
             steps_cpu.setdefault(name, []).append(times.cpu_seconds[name])
@@ -65,7 +63,7 @@ def time_config(class_map: np.ndarray, observed: np.ndarray | None, cfg: PostCon
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--class-map", help="padded uint8 class map (.npy); default: the synthetic scene")
     ap.add_argument("--observed", help="padded bool observed mask (.npy)")
@@ -74,7 +72,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (label generation: one keyframe a worker)")
     ap.add_argument("--out", help="write the results as JSON here")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     cv2.setNumThreads(args.threads)
 
     if args.class_map:
@@ -90,10 +88,7 @@ def main() -> None:
             class_map, observed, dataclasses.replace(default, **REFERENCE), args.warmup, args.repeats
         ),
     }
-    machine = (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"load {os.getloadavg()[0]:.1f}, cv2 threads {cv2.getNumThreads()}"
-    )
+    machine = f"{device_name('cpu')}, load {os.getloadavg()[0]:.1f}, cv2 threads {cv2.getNumThreads()}"
     print(f"post-processing of a {class_map.shape[0]}x{class_map.shape[1]} padded BEV "
           f"({pseudo_label_grid().pixels_per_metre:.0f} px/m, pad {PSEUDO_LABEL_PAD_PX}); {machine}")
     print(f"median of {args.repeats} after {args.warmup} warm-up calls, milliseconds (wall clock | process CPU time)")
@@ -105,9 +100,9 @@ def main() -> None:
         print(f"{name:<18}{w:>9.1f}{wr:>8.1f}{w / wr:>7.2f} |{c:>9.1f}{cr:>8.1f}{c / max(cr, 1e-9):>7.2f}")
     for name, run in runs.items():
         print(f"{name}: {run['elements']} elements, coverage {run['coverage']:.3f}")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"machine": machine, "shape": list(class_map.shape), "runs": runs}, f, indent=2)
+    res = {"machine": machine, "shape": list(class_map.shape), "runs": runs}
+    write_json(args.out, res)
+    return res
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ Cases (M elements of L = 20 points, half polygons, in (row, col) pixels):
 Each reports the median of --iters timed runs after warm-up (CUDA synchronised) of the
 forward alone and of forward + backward, and the ratio twin / warp.
 
-Usage: python scripts/bench_soft_raster.py [--device cpu|cuda|all] [--iters 20]
+Usage: python scripts/bench_soft_raster.py [--device cpu|cuda|all] [--iters 20] [--warmup 3] [--out soft_raster.json]
 The CUDA numbers are meant to be produced on the GPU machine:
     python scripts/bench_soft_raster.py --device cuda
 """
@@ -15,10 +15,10 @@ The CUDA numbers are meant to be produced on the GPU machine:
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
+from benchmarks.harness import device_name, median_time, write_json
 from engine.kernels.soft_raster import _soft_raster, soft_raster
 
 CASES = {
@@ -37,26 +37,12 @@ def _inputs(m: int, shape: tuple[int, int], device: str, seed: int = 0):
     return pts.to(device), is_polygon.to(device)
 
 
-def _median_ms(fn, device: str, iters: int) -> float:
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(iters):
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        fn()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        times.append((time.perf_counter() - t0) * 1e3)
-    times.sort()
-    return times[len(times) // 2]
-
-
-def run(device: str, iters: int) -> None:
+def run(device: str, iters: int, warmup: int = 3) -> list[dict]:
+    """The table's rows for one device (printed as they come)."""
     kind = "cuda" if device.startswith("cuda") else "cpu"
-    name = torch.cuda.get_device_name(device) if kind == "cuda" else "CPU (warp: one thread)"
+    name = device_name(device) + (" (warp: one thread)" if kind == "cpu" else "")
     print(f"device {device}: {name}")
+    rows = []
     print(f"{'case':<8}{'M':>5}{'H x W':>11}  {'pass':<10}{'warp ms':>10}{'torch ms':>10}{'torch/warp':>12}")
     for case, m, shape in CASES[kind]:
         pts, is_polygon = _inputs(m, shape, device)
@@ -73,20 +59,26 @@ def run(device: str, iters: int) -> None:
             return g
 
         for label, fn in (("forward", fwd), ("fwd+bwd", fwd_bwd)):
-            t_warp = _median_ms(lambda: fn(soft_raster), device, iters)
-            t_torch = _median_ms(lambda: fn(_soft_raster), device, iters)
+            t_warp = 1e3 * median_time(lambda: fn(soft_raster), device, warmup, iters)
+            t_torch = 1e3 * median_time(lambda: fn(_soft_raster), device, warmup, iters)
             size = f"{shape[0]}x{shape[1]}"
             print(f"{case:<8}{m:>5}{size:>11}  {label:<10}{t_warp:>10.3f}{t_torch:>10.3f}{t_torch / t_warp:>12.1f}")
+            rows.append({"device": name, "case": case, "M": m, "shape": list(shape), "pass": label,
+                         "warp_ms": t_warp, "torch_ms": t_torch, "torch_over_warp": t_torch / t_warp})
+    return rows
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="all", help="cpu, cuda, cuda:N or all")
     ap.add_argument("--iters", type=int, default=20)
-    args = ap.parse_args()
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--out", help="write the rows as JSON here")
+    args = ap.parse_args(argv)
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else []) if args.device == "all" else [args.device]
-    for d in devices:
-        run(d, args.iters)
+    rows = [r for d in devices for r in run(d, args.iters, args.warmup)]
+    write_json(args.out, {"rows": rows})
+    return rows
 
 
 if __name__ == "__main__":

@@ -156,3 +156,48 @@ def test_bench_segmenter_tiny_world(tmp_path, monkeypatch, capsys):
     assert "synthetic_realistic" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no preset"):
         bench.load_preset("no_such_preset")
+
+
+def test_harness_phases_and_interleaving():
+    from benchmarks import harness
+
+    calls = []
+    times = harness.interleaved_times({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, "cpu", 1, 2)
+    assert calls == ["a", "b"] * 3 and [len(v) for v in times.values()] == [2, 2]
+    phases = harness.Phases("cpu", ("forward", "total"))
+    for record in (False, True, True):
+        phases.recording = record
+        with phases("total"), phases("forward"):
+            sum(range(1000))
+    assert [len(v) for v in phases.seconds.values()] == [2, 2]
+    assert phases.medians()["forward"] <= phases.medians()["total"]
+    with pytest.raises(ZeroDivisionError), phases("failed"):
+        1 / 0
+    assert "failed" not in phases.seconds  # a phase that raised is not a timing
+
+
+def test_bench_soft_raster_small(tmp_path, capsys):
+    out = tmp_path / "soft.json"
+    rows = _script("bench_soft_raster").main(["--device", "cpu", "--iters", "1", "--warmup", "0", "--out", str(out)])
+    assert [r["pass"] for r in rows] == ["forward", "fwd+bwd"] and json.loads(out.read_text())["rows"] == rows
+    assert all(r["warp_ms"] > 0 and r["torch_over_warp"] > 0 for r in rows)
+    assert "torch/warp" in capsys.readouterr().out
+
+
+def test_bench_geometry_small(tmp_path, capsys):
+    out = tmp_path / "geo.json"
+    _script("bench_geometry").main(["--repeats", "1", "--warmup", "0", "--eval-samples", "1", "--out", str(out)])
+    ms = json.loads(out.read_text())["ms_per_sample"]
+    assert set(ms) == {"split_reference", "split_by_mask_float32", "split_by_mask_float64", "resample_polylines_torch",
+                       "permutations_torch", "evaluate_chamfer_ap_full", "evaluate_chamfer_ap_observed"}
+    assert all(v > 0 for v in ms.values()) and "vs reference" in capsys.readouterr().out
+
+
+def test_bench_post_small(tmp_path, capsys):
+    out = tmp_path / "post.json"
+    _script("bench_post").main(["--warmup", "0", "--repeats", "1", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert set(res["runs"]) == {"default", "reference"} and "cores" in res["machine"]
+    for run in res["runs"].values():
+        assert run["total_ms"] > 0 and run["elements"] > 0 and set(run["steps_ms"]) == set(run["steps_cpu_ms"])
+    assert "total" in capsys.readouterr().out
