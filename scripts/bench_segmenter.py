@@ -18,15 +18,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
 import statistics
-import time
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from benchmarks.harness import device_name, interleaved_times, write_json
 from mapping.configs import to_dataclass
-from mapping.data.io import atomic_write_json, read_depth, read_image
+from mapping.data.io import read_depth, read_image
 from mapping.data.store import WorldStore
 from mapping.semantics.segmenters import SegmenterConfig, SegmentRequest
 
@@ -74,14 +73,14 @@ def requests(store: WorldStore, count: int) -> list[SegmentRequest]:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--world", required=True, help="a simulated world folder")
     ap.add_argument("--presets", nargs="+", default=["synthetic_realistic"], help="besides the baseline synthetic")
     ap.add_argument("--images", type=int, default=24)
     ap.add_argument("--repeat", type=int, default=5, help="rounds (the median is over rounds)")
     ap.add_argument("--out", help="write the results as JSON")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     names = ["synthetic"] + [p for p in args.presets if p != "synthetic"]
     segmenters = {n: make_segmenter(to_dataclass(load_preset(n), SegmenterConfig)) for n in names}
     reqs = requests(WorldStore.open(args.world), args.images)
@@ -89,26 +88,21 @@ def main() -> None:
         raise SystemExit(f"{args.world}: no camera images in its first trip")
     for s in segmenters.values():  # warm-up: lazy imports, caches of the world-anchored models
         s.segment(reqs[0])
-    ms = {n: [] for n in names}
-    for _ in range(args.repeat):
-        for n, s in segmenters.items():
-            t0 = time.perf_counter()
-            for r in reqs:
-                s.segment(r)
-            ms[n].append(1e3 * (time.perf_counter() - t0) / len(reqs))
+    rounds = {n: (lambda s=s: [s.segment(r) for r in reqs]) for n, s in segmenters.items()}  # presets take turns
+    ms = {n: [1e3 * t / len(reqs) for t in v] for n, v in interleaved_times(rounds, None, 0, args.repeat).items()}
     h, w = reqs[0].rgb.shape[:2]
-    res = {"machine": f"cpu ({platform.processor() or platform.machine()})", "world": str(args.world),
+    res = {"machine": device_name("cpu"), "world": str(args.world),
            "images": len(reqs), "size": [w, h], "repeat": args.repeat,
            "presets": {n: {"ms_per_image_median": statistics.median(v), "ms_rounds": v} for n, v in ms.items()}}
     base = res["presets"]["synthetic"]["ms_per_image_median"]
     for r in res["presets"].values():
         r["ratio_to_synthetic"] = r["ms_per_image_median"] / base
-    if args.out:
-        atomic_write_json(Path(args.out), res)
+    write_json(args.out, res)
     print(json.dumps(res, indent=1))
     print(f"\n{len(reqs)} images {w}x{h} of {args.world}, median of {args.repeat} rounds")
     for n, r in res["presets"].items():
         print(f"  {n:20s} {r['ms_per_image_median']:8.2f} ms/image  {r['ratio_to_synthetic']:.2f}x synthetic")
+    return res
 
 
 if __name__ == "__main__":

@@ -19,14 +19,13 @@ ratio column is the camera render without shadows, measured in the same process.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
+import itertools
 import statistics
-import time
 
 import numpy as np
 import warp as wp
 
+from benchmarks.harness import Stopwatch, device_name, sample_times, write_json
 from engine.kernels.device import init_warp
 from engine.sim.scene import GroundSurface, Lighting, TriangleMeshes
 from engine.sim.simulator import SensorSimulator
@@ -118,19 +117,12 @@ def camera_rig(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(poses), np.stack(ks)
 
 
-def median_time(fn, warmup: int, repeats: int, device, kernel: str) -> tuple[float, float | None]:
-    """Median wall time per call, and on CUDA the mean GPU time of `kernel` per call."""
-    for i in range(warmup):
-        fn(i)
-    times = []
-    if device.is_cuda:
-        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-    for i in range(repeats):
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        fn(warmup + i)
-        wp.synchronize_device(device)
-        times.append(time.perf_counter() - t0)
+def kernel_timed(fn, warmup: int, repeats: int, device, kernel: str) -> tuple[float, float | None]:
+    """Median wall time per synchronised call of fn(i) (benchmarks.harness), and on CUDA the mean GPU
+    time of `kernel` per call (warp's kernel timing, over the timed calls)."""
+    calls = itertools.count()
+    timing = (lambda: wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)) if device.is_cuda else None
+    times = sample_times(lambda: fn(next(calls)), str(device), warmup, repeats, after_warmup=timing)
     kernel_s = None
     if device.is_cuda:
         events = wp.timing_end()
@@ -156,10 +148,9 @@ def main(argv=None) -> dict:
         size, raster_res, height_res, n_static, n_dyn, w, h, beams, steps = 200.0, 0.05, 0.5, 1000, 30, 800, 225, 32, 1800
     ground = make_ground(size, raster_res, height_res)
     static = make_static(size, n_static, rng)
-    t0 = time.perf_counter()
-    sim = SensorSimulator(ground, static, str(device))
-    wp.synchronize_device(device)
-    build_s = time.perf_counter() - t0
+    with Stopwatch(str(device)) as build:
+        sim = SensorSimulator(ground, static, str(device))
+    build_s = build.seconds
 
     ego = np.eye(4)
     ego[:3, 3] = [-20.0, -1.8, 0.0]
@@ -183,16 +174,16 @@ def main(argv=None) -> dict:
 
     timing = (args.warmup, args.repeats, device)
     rows = [
-        ("camera, no shadows", *median_time(cameras(day), *timing, "render_cameras_kernel"), cam_rays),
-        ("camera, sun shadows", *median_time(cameras(day_shadow), *timing, "render_cameras_kernel"), cam_rays),
-        ("camera, night + headlights", *median_time(cameras(night), *timing, "render_cameras_kernel"), cam_rays),
-        ("lidar", *median_time(lidar, *timing, "cast_lidar_kernel"), lidar_rays),
+        ("camera, no shadows", *kernel_timed(cameras(day), *timing, "render_cameras_kernel"), cam_rays),
+        ("camera, sun shadows", *kernel_timed(cameras(day_shadow), *timing, "render_cameras_kernel"), cam_rays),
+        ("camera, night + headlights", *kernel_timed(cameras(night), *timing, "render_cameras_kernel"), cam_rays),
+        ("lidar", *kernel_timed(lidar, *timing, "cast_lidar_kernel"), lidar_rays),
     ]
     base = rows[0][1]
     results = {
         "device": str(device),
         "device_name": device.name,
-        "host": platform.processor() or platform.machine(),
+        "host": device_name("cpu"),
         "small": args.small,
         "scene": {
             "ground_m": size,
@@ -218,9 +209,7 @@ def main(argv=None) -> dict:
             for name, t, kt, rays in rows
         ],
     }
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=2)
+    write_json(args.out, results)
     print(f"device {device} ({device.name}); scene {results['scene']}; build {build_s:.2f} s; sky {results['sky_fraction']:.2f}")
     print(f"{'case':<28} {'median ms':>10} {'kernel ms':>10} {'rays':>10} {'Mrays/s':>9} {'kernel Mrays/s':>15} {'x base':>7}")
     for r in results["rows"]:
