@@ -34,19 +34,22 @@ def sync(device) -> None:
 
 class Stopwatch:
     """`with Stopwatch(device) as sw: ...`: sw.seconds (wall) and sw.cpu_seconds (this process's CPU time)
-    of the block, the device synchronised at its start and end."""
+    of the block, the device synchronised at its start and end (sync_start / sync_end False: not there,
+    e.g. to time the host's part of work that leaves queued device work to whatever follows)."""
 
-    def __init__(self, device=None):
-        self.device = device
+    def __init__(self, device=None, sync_start: bool = True, sync_end: bool = True):
+        self.device, self.sync_start, self.sync_end = device, sync_start, sync_end
         self.seconds = self.cpu_seconds = float("nan")
 
     def __enter__(self) -> Stopwatch:
-        sync(self.device)
+        if self.sync_start:
+            sync(self.device)
         self._t0, self._c0 = time.perf_counter(), time.process_time()
         return self
 
     def __exit__(self, *exc) -> None:
-        sync(self.device)
+        if self.sync_end:
+            sync(self.device)
         self.seconds = time.perf_counter() - self._t0
         self.cpu_seconds = time.process_time() - self._c0
 
@@ -72,13 +75,15 @@ def median_time(fn: Callable[[], object], device, warmup: int, reps: int) -> flo
     return statistics.median(sample_times(fn, device, warmup, reps))
 
 
-def interleaved_times(fns: Mapping[str, Callable[[], object]], device, warmup: int, reps: int) -> dict[str, list[float]]:
+def interleaved_times(fns: Mapping[str, Callable[[], object]], device, warmup: int, reps: int,
+                      sync_end: bool = True) -> dict[str, list[float]]:
     """Seconds of each synchronised call per name: the callables take turns call by call, `warmup`
-    untimed rounds first, so that drift of the machine (other jobs, clocks) hits every one alike."""
+    untimed rounds first, so that drift of the machine (other jobs, clocks) hits every one alike
+    (sync_end False: the host's time, the device synchronised only before each call)."""
     times: dict[str, list[float]] = {k: [] for k in fns}
     for i in range(warmup + reps):
         for k, fn in fns.items():
-            with Stopwatch(device) as sw:
+            with Stopwatch(device, sync_end=sync_end) as sw:
                 fn()
             if i >= warmup:
                 times[k].append(sw.seconds)
@@ -98,8 +103,8 @@ def timed_windows(fn: Callable[[], object], device, windows: int, per_window: in
 
 class Phases:
     """Per-phase breakdown of a repeated step: `with phases("forward"): ...` inside the step, the device
-    synchronised around each phase (sync=False: not, e.g. for a phase that must run on without a sync);
-    `phases.total()` wraps the whole step. Nothing is recorded while `recording` is False (warm-up)."""
+    synchronised around each phase unless sync_start / sync_end say not (Stopwatch); a phase may wrap
+    others (e.g. "total" around the step). Nothing is recorded while `recording` is False (warm-up)."""
 
     def __init__(self, device, names: tuple[str, ...] = ()):
         self.device = device
@@ -107,8 +112,8 @@ class Phases:
         self.seconds: dict[str, list[float]] = {k: [] for k in names}
         self.cpu_seconds: dict[str, list[float]] = {k: [] for k in names}
 
-    def __call__(self, name: str, sync: bool = True) -> _Phase:
-        return _Phase(self, name, self.device if sync else None)
+    def __call__(self, name: str, sync_start: bool = True, sync_end: bool = True) -> _Phase:
+        return _Phase(self, name, self.device, sync_start, sync_end)
 
     def medians(self) -> dict[str, float]:
         """Median seconds per phase, in the order the phases were named or first met."""
@@ -119,8 +124,8 @@ class Phases:
 
 
 class _Phase(Stopwatch):
-    def __init__(self, phases: Phases, name: str, device):
-        super().__init__(device)
+    def __init__(self, phases: Phases, name: str, device, sync_start: bool, sync_end: bool):
+        super().__init__(device, sync_start, sync_end)
         self.phases, self.name = phases, name
 
     def __exit__(self, *exc) -> None:

@@ -23,11 +23,8 @@ The assign column is also printed as a share of the step.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import platform
 import statistics
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -35,6 +32,7 @@ import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 
+from benchmarks.harness import Phases, device_name, interleaved_times, write_json
 from mapping.configs import register_configs, to_dataclass
 from mapping.conventions import MASK_SPLIT_SHAPE, POLYGON_CLASSES, normalize_points
 from mapping.geometry import resample_polyline
@@ -203,11 +201,6 @@ def make_batch(model: MapModel, b: int, n: int, hw: tuple[int, int], g: int, rng
 PHASES = ("forward", "assign", "loss", "backward_step", "total")
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 class ModeStep:
     """One mode's training step on the shared model: its assigner, criterion, optimiser and
     gradient scaler, and the per-phase times of the steps after warm-up."""
@@ -219,32 +212,25 @@ class ModeStep:
         self.criterion = CRITERIA.get(mode, MapCriterion)(loss_cfg)
         self.opt = build_optimizer(model, TrainConfig(), fused=next(model.parameters()).device.type == "cuda")
         self.scaler = torch.amp.GradScaler("cuda", enabled=amp)
-        self.phases: dict[str, list[float]] = {k: [] for k in PHASES}
+        self.phases = Phases(next(model.parameters()).device, PHASES)
 
-    def __call__(self, batch, device, record: bool) -> None:
-        model, opt, scaler = self.model, self.opt, self.scaler
-        _sync(device)
-        t0 = time.perf_counter()
-        with torch.autocast("cuda", dtype=torch.float16, enabled=self.amp):
-            out = model(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
-        _sync(device)
-        t1 = time.perf_counter()
-        matchings = self.assigner(out, batch)
-        t2 = time.perf_counter()
-        losses = self.criterion(out, batch, matchings)
-        _sync(device)
-        t3 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(losses.total).backward()
-        scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
-        scaler.step(opt)
-        scaler.update()
-        _sync(device)
-        t4 = time.perf_counter()
-        if record:
-            for k, v in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
-                self.phases[k].append(v)
+    def __call__(self, batch, record: bool) -> None:
+        model, opt, scaler, phase = self.model, self.opt, self.scaler, self.phases
+        phase.recording = record
+        with phase("total"):
+            with phase("forward"), torch.autocast("cuda", dtype=torch.float16, enabled=self.amp):
+                out = model(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
+            with phase("assign", sync_end=False):  # the assigner's host time; its queued work counts in loss
+                matchings = self.assigner(out, batch)
+            with phase("loss", sync_start=False):
+                losses = self.criterion(out, batch, matchings)
+            with phase("backward_step"):
+                opt.zero_grad(set_to_none=True)
+                scaler.scale(losses.total).backward()
+                scaler.unscale_(opt)
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
+                scaler.step(opt)
+                scaler.update()
 
 
 def time_modes(model, batch, modes, device, amp: bool, warmup: int, iters: int) -> dict[str, dict[str, float]]:
@@ -254,8 +240,8 @@ def time_modes(model, batch, modes, device, amp: bool, warmup: int, iters: int) 
     steps = {m: ModeStep(model, m, amp) for m in modes}
     for it in range(warmup + iters):
         for step in steps.values():
-            step(batch, device, record=it >= warmup)
-    return {m: {k: statistics.median(v) for k, v in s.phases.items()} for m, s in steps.items()}
+            step(batch, record=it >= warmup)
+    return {m: s.phases.medians() for m, s in steps.items()}
 
 
 def time_assigners(model, batch, modes, device, amp: bool, warmup: int, iters: int) -> dict[str, dict[str, float]]:
@@ -264,18 +250,12 @@ def time_assigners(model, batch, modes, device, amp: bool, warmup: int, iters: i
     with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16, enabled=amp):
         out = model(batch.images, batch.intrinsics, batch.cam_to_ego, batch.img_aug)
     assigners = {m: make_mode_assigner(m, MODES[m][0], device) for m in modes}
-    times: dict[str, list[float]] = {m: [] for m in modes}
-    for it in range(warmup + iters):
-        for m, assigner in assigners.items():
-            _sync(device)
-            t0 = time.perf_counter()
-            assigner(out, batch)
-            if it >= warmup:
-                times[m].append(time.perf_counter() - t0)
+    calls = {m: (lambda a=a: a(out, batch)) for m, a in assigners.items()}
+    times = interleaved_times(calls, device, warmup, iters, sync_end=False)  # host time, as in a step's assign phase
     return {m: {"assign_median": statistics.median(t), "assign_min": min(t)} for m, t in times.items()}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="r50")
     p.add_argument("--device", default="auto")
@@ -292,7 +272,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     p.add_argument("--assign-only", action="store_true", help="time only the assignment phase of each mode")
     p.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. model.decoder.layers=3")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.device == "auto":
@@ -303,10 +283,7 @@ def main() -> None:
     model = MapModel(load_preset(args.preset, args.overrides)).to(device).train()
     rng = np.random.default_rng(0)
     batch = make_batch(model, args.batch, args.cameras, (args.height, args.width), args.labels, rng).to(device)
-    if device.type == "cuda":
-        name = torch.cuda.get_device_name(device)
-    else:
-        name = f"{platform.processor() or 'cpu'} ({torch.get_num_threads()} threads)"
+    name = device_name(device)
     print(f"{args.preset} train step, batch {args.batch} x {args.cameras} cams {args.height}x{args.width}, "
           f"{args.labels} labels/sample, amp {amp}, device {name}")  # fmt: skip
     if args.assign_only:
@@ -319,9 +296,9 @@ def main() -> None:
         for mode, r in results.items():
             parts = "  ".join(f"{k} {v * 1e3:7.1f} ms" for k, v in r.items())
             print(f"{mode:>17}: {parts}  ratio {r['total'] / base:.2f}x  assign share {r['assign'] / r['total']:.0%}")
-    if args.out:
-        record = {"device": name, "args": vars(args) | {"out": str(args.out)}, "median_s": results}
-        args.out.write_text(json.dumps(record, indent=1))
+    record = {"device": name, "args": vars(args) | {"out": str(args.out)}, "median_s": results}
+    write_json(args.out, record)
+    return record
 
 
 if __name__ == "__main__":

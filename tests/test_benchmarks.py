@@ -201,3 +201,21 @@ def test_bench_post_small(tmp_path, capsys):
     for run in res["runs"].values():
         assert run["total_ms"] > 0 and run["elements"] > 0 and set(run["steps_ms"]) == set(run["steps_cpu_ms"])
     assert "total" in capsys.readouterr().out
+
+
+TRAIN_TINY = ["--preset", "tiny", "--device", "cpu", "--batch", "1", "--cameras", "1", "--height", "32", "--width", "64",
+              "--labels", "2", "--warmup", "0", "--iters", "1", "--threads", "1"]
+
+
+def test_bench_train_tiny(tmp_path, capsys):
+    bench = _script("bench_train")
+    out = tmp_path / "train.json"
+    bench.main([*TRAIN_TINY, "--modes", "plain", "mask_aware", "--out", str(out)])
+    res = json.loads(out.read_text())  # what gpu_session.sh's train_bench table reads
+    assert res["args"]["preset"] == "tiny" and "cores" in res["device"]
+    for mode in ("plain", "mask_aware"):
+        m = res["median_s"][mode]
+        assert list(m) == list(bench.PHASES) and m["total"] >= m["forward"] + m["backward_step"] > 0
+    assert "ratio 1.00x" in capsys.readouterr().out
+    res = bench.main([*TRAIN_TINY, "--modes", "plain", "--assign-only"])
+    assert set(res["median_s"]["plain"]) == {"assign_median", "assign_min"}
