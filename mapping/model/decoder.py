@@ -73,10 +73,12 @@ class PointSamplingAttention(nn.Module):
 
     def _cell_size(self, like: torch.Tensor, hb: int, wb: int) -> torch.Tensor:
         """(1 / H, 1 / W) on like's device, made once per BEV shape: a new tensor per call would be a
-        host-to-device copy, which waits for the device (and cannot be captured in a CUDA graph)."""
+        host-to-device copy, which waits for the device (and cannot be captured in a CUDA graph). Made
+        outside inference mode: an inference tensor cached by an inference forward breaks later training."""
         key = (like.device, like.dtype, hb, wb)
         if key not in self._cell_sizes:
-            self._cell_sizes[key] = torch.tensor([1.0 / hb, 1.0 / wb], dtype=like.dtype, device=like.device)
+            with torch.inference_mode(False):
+                self._cell_sizes[key] = torch.tensor([1.0 / hb, 1.0 / wb], dtype=like.dtype, device=like.device)
         return self._cell_sizes[key]
 
     def forward(self, query: torch.Tensor, query_pos: torch.Tensor, reference: torch.Tensor, bev: torch.Tensor):
