@@ -27,11 +27,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
-import platform
 import statistics
-import time
 import weakref
 from pathlib import Path
 
@@ -39,6 +36,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
+from benchmarks.harness import Phases, Stopwatch, device_name, sample_times, sync, write_json
 from engine.kernels.bev_splat import _splat_bev, splat_bev
 from mapping.configs import register_configs, to_dataclass
 from mapping.model import MapModel, ModelConfig
@@ -91,11 +89,6 @@ def rig_inputs(batch: int, cameras: int, hw: tuple[int, int], device: torch.devi
     )
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 class LiveTensorBytes(TorchDispatchMode):
     """Peak bytes of the CPU tensor storages created by ops while active (forward and backward).
 
@@ -144,21 +137,18 @@ def time_forward(
 
     On CUDA, `memory` receives the peak MiB of the warm-up and of the timed iterations.
     """
-    times = []
     amp = torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None)
+    track = device.type == "cuda" and memory is not None
+
+    def after_warmup() -> None:
+        if track:
+            memory["warmup_peak_mib"] = _peak_mib(device)
+            _reset_peak(device)
+
     _reset_peak(device)
     with torch.inference_mode(), amp:
-        for i in range(warmup + iters):
-            if i == warmup and device.type == "cuda" and memory is not None:
-                memory["warmup_peak_mib"] = _peak_mib(device)
-                _reset_peak(device)
-            _sync(device)
-            t0 = time.perf_counter()
-            model(*inputs)
-            _sync(device)
-            if i >= warmup:
-                times.append(time.perf_counter() - t0)
-    if device.type == "cuda" and memory is not None:
+        times = sample_times(lambda: model(*inputs), device, warmup, iters, after_warmup)
+    if track:
         memory["peak_mib"] = _peak_mib(device)
     return times
 
@@ -182,16 +172,9 @@ def time_graph_forward(model: MapModel, inputs, device: torch.device, warmup: in
         except Exception as e:  # noqa: BLE001 (report why, the other numbers stand)
             return None, f"{type(e).__name__}: {e}"
         graph.replay()
-        _sync(device)
+        sync(device)
         diff = max(float((a - b).abs().max()) for a, b in ((out.cls_logits, eager.cls_logits), (out.points, eager.points)))
-        times = []
-        for i in range(warmup + iters):
-            _sync(device)
-            t0 = time.perf_counter()
-            graph.replay()
-            _sync(device)
-            if i >= warmup:
-                times.append(time.perf_counter() - t0)
+        times = sample_times(graph.replay, device, warmup, iters)
     return times, diff
 
 
@@ -212,7 +195,7 @@ def train_peak_mib(model: MapModel, inputs, device: torch.device) -> float:
                 loss = sum(t.float().mean() for t in heads)
                 loss.backward()
                 del out, loss
-        _sync(device)
+        sync(device)
         if device.type == "cuda":
             return (torch.cuda.max_memory_allocated(device) - base) / 2**20
         return tracker.peak / 2**20
@@ -231,21 +214,20 @@ def time_stages(
         "view_transform": (model.view_transform,) * 2,
         "decoder": (model.decoder,) * 2,
     }
-    marks: dict[str, list[float]] = {k: [] for k in stages}
+    phases = Phases(device, tuple(stages))  # every call recorded; the warm-up's are dropped below
     peaks: dict[str, list[float]] = {k: [] for k in stages}
-    start: dict[str, tuple[float, int]] = {}
+    start: dict[str, tuple[object, int]] = {}
     cuda = device.type == "cuda"
     handles = []
     for name, (first, last) in stages.items():
 
         def pre(_m, _a, name=name):
             _reset_peak(device)
-            start[name] = (time.perf_counter(), torch.cuda.memory_allocated(device) if cuda else 0)
+            start[name] = (phases(name).__enter__(), torch.cuda.memory_allocated(device) if cuda else 0)
 
         def post(_m, _a, _o, name=name):
-            _sync(device)
-            t0, mem0 = start[name]
-            marks[name].append(time.perf_counter() - t0)
+            phase, mem0 = start[name]
+            phase.__exit__(None, None, None)
             if cuda:
                 peaks[name].append((torch.cuda.max_memory_allocated(device) - mem0) / 2**20)
 
@@ -255,7 +237,7 @@ def time_stages(
     finally:
         for h in handles:
             h.remove()
-    times = {k: statistics.median(v[warmup:]) for k, v in marks.items()}
+    times = {k: statistics.median(v[warmup:]) for k, v in phases.seconds.items()}
     return times, ({k: statistics.median(v[warmup:]) for k, v in peaks.items()} if cuda else {})
 
 
@@ -280,7 +262,7 @@ def inference_peak_mib(model: MapModel, inputs, device: torch.device) -> float:
         _reset_peak(device)
         base = torch.cuda.memory_allocated(device)
         model(*inputs)
-        _sync(device)
+        sync(device)
         return (torch.cuda.max_memory_allocated(device) - base) / 2**20
 
 
@@ -334,12 +316,10 @@ def bench_splat_op(model: MapModel, inputs, hw: tuple[int, int], device: torch.d
             tracker = LiveTensorBytes() if device.type == "cpu" and i == 0 else None
             _reset_peak(device)
             base = torch.cuda.memory_allocated(device) if device.type == "cuda" else 0
-            t0 = time.perf_counter()
-            with tracker or contextlib.nullcontext():
+            with Stopwatch(device, sync_start=False) as sw, tracker or contextlib.nullcontext():  # synced by _reset_peak
                 torch.autograd.grad(splat(prob, context, cells, vt.splat_grid.shape), (prob, context), cot)
-            _sync(device)
             if i >= args.warmup:
-                times[name].append(time.perf_counter() - t0)
+                times[name].append(sw.seconds)
             if tracker is not None:
                 peaks[name] = tracker.peak / 2**20
             elif device.type == "cuda" and i == args.warmup:
@@ -356,7 +336,7 @@ def bench_splat_op(model: MapModel, inputs, hw: tuple[int, int], device: torch.d
     return res
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="r50", help="conf/model/<preset>.yaml")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
@@ -376,7 +356,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     p.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. model.decoder.layers=3")
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -390,10 +370,7 @@ def main() -> None:
     torch.manual_seed(0)
     model = MapModel(load_preset(args.preset, args.overrides)).to(device).eval()
     inputs = rig_inputs(args.batch, args.cameras, hw, device)
-    if device.type == "cuda":
-        name = torch.cuda.get_device_name(device)
-    else:
-        name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} threads)"
+    name = device_name(device)
     params = sum(p.numel() for p in model.parameters()) / 1e6
     print(
         f"model {args.preset} ({params:.1f} M params), {args.batch} x {args.cameras} x {hw[0]}x{hw[1]}, "
@@ -430,7 +407,8 @@ def main() -> None:
             results["cuda_graph"] = {**s, "max_abs_diff_vs_eager": diff}
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=2))
+    write_json(args.out, results)
+    return results
 
 
 if __name__ == "__main__":

@@ -219,3 +219,19 @@ def test_bench_train_tiny(tmp_path, capsys):
     assert "ratio 1.00x" in capsys.readouterr().out
     res = bench.main([*TRAIN_TINY, "--modes", "plain", "--assign-only"])
     assert set(res["median_s"]["plain"]) == {"assign_median", "assign_min"}
+
+
+def test_bench_model_tiny(tmp_path, capsys):
+    """gpu_session.sh's train and train_bench calls at toy size: inference (then a training pass: --train-memory),
+    autocast, stages, both splats and the op alone."""
+    out = tmp_path / "model.json"
+    _script("bench_model").main(["--preset", "tiny", "--device", "cpu", "--threads", "1", "--height", "32", "--width", "64",
+                                 "--cameras", "1", "--warmup", "0", "--iters", "1", "--amp", "--breakdown", "--splat",
+                                 "both", "--train-memory", "--op", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert res["preset"] == "tiny" and res["input"] == [1, 1, 32, 64] and set(res["splat_op"]) == {"twin", "kernel"}
+    for splat in ("splat_twin", "splat_kernel"):
+        r = res[splat]
+        assert r["fp32"]["fps"] > 0 and r["fp32"]["median_ms"] > 0 and r["bfloat16"]["median_ms"] > 0
+        assert set(r["stages_ms"]) == {"backbone+neck", "view_transform", "decoder"} and r["train_peak_mib"] > 0
+    assert "kernel vs twin" in capsys.readouterr().out
