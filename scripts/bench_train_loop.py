@@ -38,12 +38,9 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import os
-import platform
 import statistics
 import sys
-import time
 import traceback
 import warnings
 from pathlib import Path
@@ -52,9 +49,9 @@ import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 
+from benchmarks.harness import Stopwatch, device_name, sync, write_json
 from mapping.configs import register_configs, to_dataclass
 from mapping.conventions import POLYGON_CLASSES, pseudo_label_grid
-from mapping.data.io import atomic_write_bytes
 from mapping.data.records import MapElement, VectorMap
 from mapping.data.source import SourceConfig, open_source
 from mapping.data.store import WorldStore
@@ -133,9 +130,12 @@ def corridor_mask(token: str, half_width_m: float = 7.5, holes: int = 3):
 
 
 def corridor_labels(store, split: str, root: Path) -> LabelStore:
-    """The bench's pseudo-label store (module docstring), built once."""
+    """The bench's pseudo-label store (module docstring), built once; it records the world it was made from
+    (the trainer checks a label store's data), one written before stores recorded theirs is rebuilt."""
     if (root / "index.json").is_file():
-        return LabelStore.open(root)
+        found = LabelStore.open(root)
+        if found.provenance is not None:
+            return found
     labels = {}
     for kf in keyframes(store, split):
         mask, grid = corridor_mask(kf.sample.token)
@@ -145,15 +145,11 @@ def corridor_labels(store, split: str, root: Path) -> LabelStore:
             for run in split_element_by_mask(e.points, closed, mask, grid, reclose_cut_polygons=True):
                 elements.append(MapElement(e.cls, run.points))
         labels[kf.sample.token] = PseudoLabel(VectorMap(tuple(elements)), mask, float(mask.mean()))
-    return write_label_store(root, "bench-corridor-v1", labels)
+    return write_label_store(root, "bench-corridor-v1", labels,
+                             provenance=store.provenance.derived("labels", labels="bench-corridor-v1", split=split))
 
 
 # ----------------------------------------------------------------------------- timing
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 class Loop:
@@ -177,15 +173,13 @@ class Loop:
             return next(self.batches)
 
     def run(self, steps: int, record: bool) -> None:
-        dev = self.trainer.device
-        _sync(dev)
-        t0, n = time.perf_counter(), 0
-        for _ in range(steps):
-            batch = self._next()
-            self.trainer.train_step(batch)
-            n += batch.size
-        _sync(dev)
-        dt = time.perf_counter() - t0
+        n = 0
+        with Stopwatch(self.trainer.device) as turn:
+            for _ in range(steps):
+                batch = self._next()
+                self.trainer.train_step(batch)
+                n += batch.size
+        dt = turn.seconds
         if record:
             self.samples += n
             self.seconds += dt
@@ -209,12 +203,11 @@ def check_assignment(device: torch.device, count: int) -> dict:
     rng = np.random.default_rng(0)
     problems = [random_problem(rng, KINDS[k % len(KINDS)] if k % 3 == 0 else "random") for k in range(count)]
     cfg = AssignConfig()
-    t0 = time.perf_counter()
-    got, left = batched_objectives(problems, cfg, str(device))
-    want = [cpsat_objective(p, cfg) for p in problems]
+    with Stopwatch() as sw:
+        got, left = batched_objectives(problems, cfg, str(device))
+        want = [cpsat_objective(p, cfg) for p in problems]
     wrong = sum(a != b for a, b in zip(got, want))
-    return {"problems": count, "wrong": wrong, "left_to_host": left, "ok": wrong == 0,
-            "seconds": time.perf_counter() - t0}  # fmt: skip
+    return {"problems": count, "wrong": wrong, "left_to_host": left, "ok": wrong == 0, "seconds": sw.seconds}
 
 
 def check_data_path(t, steps: int = 3) -> dict:
@@ -241,7 +234,7 @@ def check_syncs(trainer, steps: int, expect_none: bool) -> dict:
     """Host synchronisations in `steps` training steps (CUDA only): counted with the sync debug mode's warnings."""
     loop = Loop(Spec("tiny", "plain", 1, "device", "eager"), trainer)
     loop.run(2, record=False)  # warm-up outside the count (first launches, cuDNN autotuning)
-    _sync(trainer.device)
+    sync(trainer.device)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         torch.cuda.set_sync_debug_mode("warn")
@@ -301,7 +294,7 @@ def table(results: dict, base: str | None) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--configs", nargs="+", default=None, help="preset:mode:batch:data_path:accel (first: baseline)")
@@ -316,24 +309,24 @@ def main() -> None:
     p.add_argument("--check-problems", type=int, default=300)
     p.add_argument("--threads", type=int, default=1, help="torch threads on a CPU")
     p.add_argument("--out", type=Path, default=None)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
     specs = list(dict.fromkeys(Spec.parse(c) for c in (args.configs or CPU_CONFIGS)))  # each once, in order
     register_configs()
-    t0 = time.perf_counter()
-    if args.world_dir is not None:
-        store = WorldStore.open(args.world_dir)
-    else:
-        with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-            world_cfg = to_dataclass(compose("config", overrides=[f"world={args.world}"]).world, WorldConfig)
-        store = open_source(SourceConfig(), args.data_root, world=world_cfg, device=str(device), progress=False)
-    labels_root = args.labels_root or Path(args.data_root) / "bench_labels" / Path(store.root).name
-    if any(s.mode == "mask_aware" for s in specs) or args.check:
-        corridor_labels(store, "train", labels_root)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{platform.processor() or 'cpu'} ({torch.get_num_threads()} threads)"
-    print(f"world {Path(store.root).name} ready in {time.perf_counter() - t0:.1f} s; device {name}", flush=True)
+    with Stopwatch() as ready:
+        if args.world_dir is not None:
+            store = WorldStore.open(args.world_dir)
+        else:
+            with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+                world_cfg = to_dataclass(compose("config", overrides=[f"world={args.world}"]).world, WorldConfig)
+            store = open_source(SourceConfig(), args.data_root, world=world_cfg, device=str(device), progress=False)
+        labels_root = args.labels_root or Path(args.data_root) / "bench_labels" / Path(store.root).name
+        if any(s.mode == "mask_aware" for s in specs) or args.check:
+            corridor_labels(store, "train", labels_root)
+    name = device_name(device)
+    print(f"world {Path(store.root).name} ready in {ready.seconds:.1f} s; device {name}", flush=True)
     record: dict = {"device": name, "args": {k: str(v) for k, v in vars(args).items()}, "checks": {}, "loops": {}}
     if args.check:
         checks = record["checks"]
@@ -354,20 +347,18 @@ def main() -> None:
         del plain
 
     def save(loops: dict[str, Loop], final: bool) -> None:  # after every round: a run cut short keeps what it timed
-        if args.out:
-            partial = {} if final else {k: {**v.result(), "partial": True} for k, v in loops.items() if v.turns}
-            doc = {**record, "loops": {**record["loops"], **partial}}
-            atomic_write_bytes(args.out, json.dumps(doc, indent=1, default=str).encode())
+        partial = {} if final else {k: {**v.result(), "partial": True} for k, v in loops.items() if v.turns}
+        write_json(args.out, {**record, "loops": {**record["loops"], **partial}})
 
     save({}, final=False)
     loops: dict[str, Loop] = {}
     for spec in specs:
         try:
-            t1 = time.perf_counter()
-            loops[spec.name] = Loop(spec, build(spec, args, store, labels_root))
-            t2 = time.perf_counter()
-            loops[spec.name].run(args.warmup, record=False)
-            print(f"{spec.name}: built in {t2 - t1:.1f} s, {args.warmup} warm-up steps in {time.perf_counter() - t2:.1f} s",
+            with Stopwatch() as built:
+                loops[spec.name] = Loop(spec, build(spec, args, store, labels_root))
+            with Stopwatch() as warm:
+                loops[spec.name].run(args.warmup, record=False)
+            print(f"{spec.name}: built in {built.seconds:.1f} s, {args.warmup} warm-up steps in {warm.seconds:.1f} s",
                   flush=True)  # fmt: skip
         except Exception as e:  # noqa: BLE001 (report it, time the others)
             record["loops"][spec.name] = {"error": f"{type(e).__name__}: {e}"}
@@ -395,6 +386,7 @@ def main() -> None:
         print(f"check {k}: {'ok' if v.get('ok', True) else 'FAILED'} {json.dumps(v, default=str)[:160]}")
     print(table(ordered, specs[0].name if specs else None))
     sys.stdout.flush()
+    return record
 
 
 if __name__ == "__main__":

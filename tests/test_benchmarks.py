@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 import zipfile
 from pathlib import Path
 
@@ -15,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _script(name: str):
     spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up while the script runs
     spec.loader.exec_module(mod)
     return mod
 
@@ -133,7 +135,9 @@ def test_bench_labels_tiny_world(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "bench_labels").exists()  # the label runs' caches are removed
 
 
-def test_bench_segmenter_tiny_world(tmp_path, monkeypatch, capsys):
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    """world=tiny simulated once for the benchmarks that read a world."""
     from hydra import compose, initialize_config_dir
 
     from mapping.configs import register_configs, to_dataclass
@@ -143,7 +147,11 @@ def test_bench_segmenter_tiny_world(tmp_path, monkeypatch, capsys):
     register_configs()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         world = to_dataclass(compose("config", overrides=["world=tiny"]).world, WorldConfig)
-    store = simulate_world(world, tmp_path, device="cpu", progress=False)
+    return simulate_world(world, tmp_path_factory.mktemp("world"), device="cpu", progress=False)
+
+
+def test_bench_segmenter_tiny_world(tiny_world, tmp_path, monkeypatch, capsys):
+    store = tiny_world
     bench = _script("bench_segmenter")
     out = tmp_path / "seg.json"
     monkeypatch.setattr("sys.argv", ["bench_segmenter.py", "--world", str(store.root), "--presets", "synthetic_clean",
@@ -235,3 +243,19 @@ def test_bench_model_tiny(tmp_path, capsys):
         assert r["fp32"]["fps"] > 0 and r["fp32"]["median_ms"] > 0 and r["bfloat16"]["median_ms"] > 0
         assert set(r["stages_ms"]) == {"backbone+neck", "view_transform", "decoder"} and r["train_peak_mib"] > 0
     assert "kernel vs twin" in capsys.readouterr().out
+
+
+def test_bench_train_loop_tiny_world(tiny_world, tmp_path, capsys):
+    """gpu_session.sh's train_bench loop call at toy size (its CPU checks, a loader and a device-path loop)."""
+    out = tmp_path / "loop.json"
+    configs = ["tiny:plain:1:loader:eager", "tiny:mask_aware:1:device:eager"]
+    _script("bench_train_loop").main(["--device", "cpu", "--world-dir", str(tiny_world.root), "--data-root", str(tmp_path),
+                                      "--check", "--check-problems", "3", "--warmup", "1", "--steps", "2", "--chunk", "1",
+                                      "--out", str(out), "--configs", *configs])
+    res = json.loads(out.read_text())  # what gpu_session.sh's train_bench table reads
+    assert "cores" in res["device"] and set(res["checks"]) == {"assignment_vs_cpsat", "device_data_vs_loader"}
+    assert all(c["ok"] for c in res["checks"].values())
+    assert list(res["loops"]) == configs
+    for loop in res["loops"].values():
+        assert loop["samples_per_s"] > 0 and loop["samples"] == 2 and "partial" not in loop
+    assert "| tiny:mask_aware:1:device:eager |" in capsys.readouterr().out
