@@ -25,8 +25,8 @@ Then one training step's worth (--step BATCH LAYERS problems): the batched cost 
 (build_problems) against one build_problem per problem, the solve serial and through
 assign_batch, and with --step-ms (a plain step from bench_train) the share of the step.
 
-Usage: python scripts/bench_assign.py [--problems 100] [--seed 0] [--threads 2] [--reference cbc cpsat]
-       [--step 2 6] [--step-ms 166.9] [--device cuda]
+Usage: PYTHONPATH=. python scripts/bench_assign.py [--problems 100] [--seed 0] [--threads 2] [--reference cbc cpsat]
+       [--step 2 6] [--step-ms 166.9] [--device cuda] [--out assign.json]
 """
 
 from __future__ import annotations
@@ -34,9 +34,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-import os
 import platform
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -45,6 +43,7 @@ import torch
 from ortools.sat.python import cp_model
 from scipy.optimize import linear_sum_assignment
 
+from benchmarks.harness import device_name, median_time, sample_times, write_json
 from mapping.conventions import BEV, NUM_POINTS, normalize_points
 from mapping.train.assign import AssignConfig, AssignmentProblem, CostConfig, assign, assign_batch
 from mapping.train.assign.costs import build_problem, build_problems, stack_subsegments
@@ -287,14 +286,11 @@ def reference_assign_cpsat(problem: AssignmentProblem, touches: np.ndarray, scal
 REFERENCE_SOLVERS = {"cbc": reference_assign_cbc, "cpsat": reference_assign_cpsat}
 
 
-def _timed(fn, *args, repeats: int = 1):
-    """(result, median wall ms over repeats): the median damps other processes' noise."""
-    ms = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        ms.append((time.perf_counter() - t0) * 1e3)
-    return out, float(np.median(ms))
+def _timed(fn, *args, repeats: int = 1, device=None):
+    """(last result, median ms over repeats, benchmarks.harness): the median damps other processes' noise."""
+    out = []
+    seconds = sample_times(lambda: out.append(fn(*args)), device, 0, repeats)
+    return out[-1], 1e3 * float(np.median(seconds))
 
 
 def _row(name: str, t, base: float) -> str:
@@ -303,7 +299,7 @@ def _row(name: str, t, base: float) -> str:
             f"{base / np.median(t):>9.1f}")  # fmt: skip
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
@@ -317,7 +313,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="where the step's cost pass runs (the solver is on the host)")
     ap.add_argument("--step-ms", type=float, default=None,
                     help="plain training step time (ms, e.g. from bench_train) for the share of step time")
-    args = ap.parse_args()  # fmt: skip
+    ap.add_argument("--out", default=None, help="write the medians as JSON here")
+    args = ap.parse_args(argv)  # fmt: skip
     if "cbc" in args.reference:
         try:
             import pulp  # noqa: F401, PLC0415
@@ -368,7 +365,7 @@ def main() -> None:
             costs[name].append(c)
         ref_vars.append(nv if refs else 0)
 
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs visible; "
+    print(f"machine: {device_name('cpu')}; "
           f"python {platform.python_version()}, ortools CP-SAT, scipy linear_sum_assignment"
           + (f", PuLP {__import__('pulp').__version__} + CBC" if "cbc" in args.reference else ""))  # fmt: skip
     counts = np.array([p.num_labels for p, _ in problems])
@@ -396,21 +393,26 @@ def main() -> None:
         print(f"{name}: median {np.median(ref_vars):.0f} variables (max {max(ref_vars)}); its optimum is lower than "
               f"ours (uncapped one-to-one) in {(rc < ou - 1e-3).sum()}/{len(ou)} problems, higher in "
               f"{(rc > ou + 1e-3).sum()}")  # fmt: skip
-    _step(problems, inputs, cost_cfg, variants, times, refs, args)
+    res = {"machine": device_name("cpu"), "device": device_name(args.device), "problems": len(problems),
+           "cost_ms_median": float(np.median(cost_ms)), "median_ms": {k: float(np.median(t)) for k, t in times.items()},
+           "ours_equal_to_exhaustive": int((~worse).sum()),
+           "step": _step(problems, inputs, cost_cfg, variants, times, refs, args)}
+    write_json(args.out, res)
+    return res
 
 
-def _step(problems, inputs, cost_cfg, variants, times, refs, args) -> None:
+def _step(problems, inputs, cost_cfg, variants, times, refs, args) -> dict:
     """One training step's worth: every sample x layer, costs batched, solved serially and pooled."""
     n = args.step[0] * args.step[1]
-    batch, xs = [p for p, _ in problems[:n]], [x.to(torch.device(args.device)) for x in inputs[:n]]
-    build_step(xs, cost_cfg)
-    built = np.median([_timed(build_step, xs, cost_cfg)[1] for _ in range(3)])
-    one_by_one = np.median([_timed(lambda: [x.problem(cost_cfg) for x in xs])[1] for _ in range(3)])
+    device = torch.device(args.device)
+    batch, xs = [p for p, _ in problems[:n]], [x.to(device) for x in inputs[:n]]
+    built = 1e3 * median_time(lambda: build_step(xs, cost_cfg), device, 1, 3)
+    one_by_one = 1e3 * median_time(lambda: [x.problem(cost_cfg) for x in xs], device, 0, 3)
     ours = variants["ours"]
     with ThreadPoolExecutor(args.threads) as pool:
         assign_batch(batch, ours, pool)
-        serial = np.median([_timed(lambda: [assign(p, ours) for p in batch])[1] for _ in range(5)])
-        pooled = np.median([_timed(assign_batch, batch, ours, pool)[1] for _ in range(5)])
+        serial = 1e3 * median_time(lambda: [assign(p, ours) for p in batch], None, 0, 5)
+        pooled = 1e3 * median_time(lambda: assign_batch(batch, ours, pool), None, 0, 5)
     print(f"\none step ({args.step[0]} samples x {args.step[1]} layers = {n} problems, costs on {args.device}): "
           f"cost matrices batched "
           f"{built:.1f} ms (one at a time {one_by_one:.1f} ms); solve serial {serial:.1f} ms, "
@@ -422,6 +424,8 @@ def _step(problems, inputs, cost_cfg, variants, times, refs, args) -> None:
         total = built + pooled
         print(f"share of a {args.step_ms:.1f} ms step: ours (costs + solve) {100 * total / args.step_ms:.1f} %; "
               + ", ".join(f"{k} {100 * (built + per_step[k]) / args.step_ms:.0f} %" for k in refs))  # fmt: skip
+    return {"problems": n, "costs_batched_ms": built, "costs_one_by_one_ms": one_by_one, "solve_serial_ms": serial,
+            "solve_pooled_ms": pooled, "solve_summed_ms": per_step}
 
 
 if __name__ == "__main__":

@@ -259,3 +259,15 @@ def test_bench_train_loop_tiny_world(tiny_world, tmp_path, capsys):
     for loop in res["loops"].values():
         assert loop["samples_per_s"] > 0 and loop["samples"] == 2 and "partial" not in loop
     assert "| tiny:mask_aware:1:device:eager |" in capsys.readouterr().out
+
+
+def test_bench_assign_small(tmp_path, capsys):
+    out = tmp_path / "assign.json"
+    _script("bench_assign").main(["--problems", "2", "--repeats", "1", "--reference", "cpsat", "--step", "1", "2",
+                                  "--step-ms", "100", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert set(res["median_ms"]) == {"hungarian", "ours", "ours_cpsat", "cpsat_full", "exhaustive", "reference_cpsat"}
+    assert all(v > 0 for v in res["median_ms"].values()) and res["problems"] == 2
+    assert res["ours_equal_to_exhaustive"] == 2  # the exact search finds the optimum
+    assert res["step"]["problems"] == 2 and res["step"]["costs_batched_ms"] > 0 and res["step"]["solve_pooled_ms"] > 0
+    assert "share of a 100.0 ms step" in capsys.readouterr().out
