@@ -1,6 +1,6 @@
 """Benchmark of the per-training-sample geometry: mask splitting, resampling, permutations, and the evaluator.
 
-    python scripts/bench_geometry.py [--device cpu|cuda] [--repeats 50] [--threads 1] [--out geometry.json]
+    PYTHONPATH=. python scripts/bench_geometry.py [--device cpu|cuda] [--repeats 50] [--threads 1] [--out geometry.json]
 
 Inputs are realistic for the training step: 50 predictions x 20 points (10 of them
 polygons) over the 256 x 128 split mask (mapping.conventions.MASK_SPLIT_SHAPE) with

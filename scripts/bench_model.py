@@ -18,9 +18,9 @@ storages every op creates (`LiveTensorBytes`; scratch space inside one op is not
 instead of / before the warp kernel, for its cost in the same process; `--op` first times
 the splat op alone (forward + backward, twin and kernel alternating) at the preset's shapes.
 
-    python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown          # FPS, memory
-    python scripts/bench_model.py --preset r50 --device cuda --op --splat both --train-memory
-    python scripts/bench_model.py --preset tiny --device cpu --threads 1 --op --splat both  # this machine
+    PYTHONPATH=. python scripts/bench_model.py --preset r50 --device cuda --amp --breakdown          # FPS, memory
+    PYTHONPATH=. python scripts/bench_model.py --preset r50 --device cuda --op --splat both --train-memory
+    PYTHONPATH=. python scripts/bench_model.py --preset tiny --device cpu --threads 1 --op --splat both  # this machine
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ GPU time of the ray-casting kernel alone is reported too (warp's activity timing
 counts primary rays (one per pixel); shadow rays come on top. The baseline of the
 ratio column is the camera render without shadows, measured in the same process.
 
-    python scripts/bench_sim.py --device cuda --out bench_sim_cuda.json
-    python scripts/bench_sim.py --device cpu --small
+    PYTHONPATH=. python scripts/bench_sim.py --device cuda --out bench_sim_cuda.json
+    PYTHONPATH=. python scripts/bench_sim.py --device cpu --small
 """
 
 from __future__ import annotations

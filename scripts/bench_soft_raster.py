@@ -7,9 +7,9 @@ Cases (M elements of L = 20 points, half polygons, in (row, col) pixels):
 Each reports the median of --iters timed runs after warm-up (CUDA synchronised) of the
 forward alone and of forward + backward, and the ratio twin / warp.
 
-Usage: python scripts/bench_soft_raster.py [--device cpu|cuda|all] [--iters 20] [--warmup 3] [--out soft_raster.json]
+Usage: PYTHONPATH=. python scripts/bench_soft_raster.py [--device cpu|cuda|all] [--iters 20] [--warmup 3] [--out soft_raster.json]
 The CUDA numbers are meant to be produced on the GPU machine:
-    python scripts/bench_soft_raster.py --device cuda
+    PYTHONPATH=. python scripts/bench_soft_raster.py --device cuda
 """
 
 from __future__ import annotations

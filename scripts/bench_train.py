@@ -8,8 +8,8 @@ PV / depth targets. Each mode runs the Trainer's step (forward under autocast on
 warm-up; medians per phase (synchronised), and the ratio of every mode to `plain`,
 measured in the same process, the modes taking turns step by step (round-robin).
 
-    python scripts/bench_train.py --preset r50 --device cuda --batch 4 --amp   # GPU numbers
-    python scripts/bench_train.py --preset tiny --device cpu --height 56 --width 200
+    PYTHONPATH=. python scripts/bench_train.py --preset r50 --device cuda --batch 4 --amp   # GPU numbers
+    PYTHONPATH=. python scripts/bench_train.py --preset tiny --device cpu --height 56 --width 200
 Modes: plain (Hungarian, MapTRv2 losses), plain_dice (+ rendered Dice cost 10 and loss 15),
 mask_aware (hybrid assignment + masked Dice / BEV / focal exclusion); the default set.
 mask_aware_before / plain_before: the same losses with the assignment as it ran before

@@ -27,9 +27,9 @@ path equals the loader path; a plain step makes no host synchronisation (counted
 torch.cuda.set_sync_debug_mode("warn"): ok only at 0); the synchronisations of a mask-aware
 step are counted; CUDA graphs give the eager forward's outputs. A table is printed last; --out writes JSON.
 
-    python scripts/bench_train_loop.py --device cuda --check --out loop.json \\
+    PYTHONPATH=. python scripts/bench_train_loop.py --device cuda --check --out loop.json \\
         --configs tiny:plain:32:loader:eager tiny:plain:32:device:eager tiny:plain:64:device:graphs
-    PMT_DATA_ROOT=/work/data/shared python scripts/bench_train_loop.py --device cpu --steps 6   # CPU, small
+    PMT_DATA_ROOT=/work/data/shared PYTHONPATH=. python scripts/bench_train_loop.py --device cpu --steps 6   # CPU, small
 """
 
 from __future__ import annotations

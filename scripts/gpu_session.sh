@@ -9,6 +9,7 @@ phase=${1:?usage: gpu_session.sh kernels|extras|recon|recon21|labels21|train|tra
 OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"  # scripts/bench_* import benchmarks/ (the timing harness)
 run() { local name=$1; shift; echo "=== $name: $*"; "$@" > "$OUT/$name.log" 2>&1; local rc=$?; tail -n 25 "$OUT/$name.log"; echo "=== $name rc=$rc"; }
 
 # ---- report phases (issue 20): a report preset (PRESET, default bench_gpu) spread over GPU jobs.
