@@ -33,12 +33,11 @@ import glob
 import os
 import sys
 import tarfile
-import time
 from pathlib import Path
 
 import torch
 
-from benchmarks.harness import device_name, median_time, write_json
+from benchmarks.harness import Stopwatch, device_name, median_time, write_json
 from benchmarks.surfel_scenes import FULL, SMALL, perspective_scene
 from engine.kernels.surfel_raster import render_surfels
 
@@ -63,15 +62,15 @@ def build(src: Path, build_dir: Path, jobs: int, verbose: bool):
     os.environ.setdefault("MAX_JOBS", str(jobs))
     flags = sys.getdlopenflags()
     sys.setdlopenflags(os.RTLD_LAZY | os.RTLD_LOCAL)  # launchers of the CUDA files left out stay unresolved
-    t0 = time.perf_counter()
     try:
-        mod = load(name="gsplat_2dgs_peer", sources=sources,
-                   extra_include_paths=[str(cuda / "include"), str(cuda / "csrc" / "third_party" / "glm")],
-                   extra_cflags=["-O3", "-Wno-attributes"], extra_cuda_cflags=["-O3", "-use_fast_math"],
-                   build_directory=str(build_dir), verbose=verbose)
+        with Stopwatch() as build_clock:
+            mod = load(name="gsplat_2dgs_peer", sources=sources,
+                       extra_include_paths=[str(cuda / "include"), str(cuda / "csrc" / "third_party" / "glm")],
+                       extra_cflags=["-O3", "-Wno-attributes"], extra_cuda_cflags=["-O3", "-use_fast_math"],
+                       build_directory=str(build_dir), verbose=verbose)
     finally:
         sys.setdlopenflags(flags)
-    return mod, time.perf_counter() - t0
+    return mod, build_clock.seconds
 
 
 class _Project2DGS(torch.autograd.Function):

@@ -25,12 +25,11 @@ import argparse
 import dataclasses
 import math
 import shutil
-import time
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 
-from benchmarks.harness import device_name, write_json
+from benchmarks.harness import Stopwatch, device_name, write_json
 from engine.recon.config import ReconConfig, StepEngine
 from mapping.configs import register_configs, to_dataclass
 from mapping.data.simulate import resolve_device, simulate_world
@@ -55,23 +54,23 @@ def warm_up(recon: ReconConfig, device: str) -> float:
     from engine.recon.optimize import make_reconstruction
     from mapping.labels.reconstruct import bev_grid
 
-    t0 = time.perf_counter()
-    road = synthetic_road(length=6.0, spacing=0.25, width=64, height=18, frame_step=3.0, device=device)
-    for engine in (recon.engine, StepEngine(fused=False)):
-        cfg = dataclasses.replace(recon, spacing=0.25, engine=engine, epochs=1)
-        r = make_reconstruction(road.poses, road.views, cfg, road.lidar_points, grid=road.grid)
-        for k in range(min(r.total_steps, recon.engine.graph_warmup + 2)):
-            r.step(r.order(0)[k])
-    grid, pad = bev_grid(recon)
-    pose = np.eye(4)
-    render_bev(r.model, pose, grid.padded(pad), pad)
-    return time.perf_counter() - t0
+    with Stopwatch(device) as sw:
+        road = synthetic_road(length=6.0, spacing=0.25, width=64, height=18, frame_step=3.0, device=device)
+        for engine in (recon.engine, StepEngine(fused=False)):
+            cfg = dataclasses.replace(recon, spacing=0.25, engine=engine, epochs=1)
+            r = make_reconstruction(road.poses, road.views, cfg, road.lidar_points, grid=road.grid)
+            for k in range(min(r.total_steps, recon.engine.graph_warmup + 2)):
+                r.step(r.order(0)[k])
+        grid, pad = bev_grid(recon)
+        pose = np.eye(4)
+        render_bev(r.model, pose, grid.padded(pad), pad)
+    return sw.seconds
 
 
 def _labels(store, recon, seg, post, root: Path, labels: LabelsConfig, device: str) -> tuple[float, object]:
-    t0 = time.perf_counter()
-    out = make_pseudolabels(store, recon, seg, post, root, labels, device=device, progress=False)
-    return time.perf_counter() - t0, out
+    with Stopwatch(device) as sw:
+        out = make_pseudolabels(store, recon, seg, post, root, labels, device=device, progress=False)
+    return sw.seconds, out
 
 
 def main() -> int:
@@ -95,10 +94,10 @@ def main() -> int:
     seg = to_dataclass(cfg.segmenter, SegmenterConfig)
     post = to_dataclass(cfg.post, PostConfig)
     labels = to_dataclass(cfg.labels, LabelsConfig)
-    t0 = time.perf_counter()
-    store = simulate_world(to_dataclass(cfg.world, WorldConfig), data_root, device=device, progress=False)
+    with Stopwatch(device) as simulated:
+        store = simulate_world(to_dataclass(cfg.world, WorldConfig), data_root, device=device, progress=False)
     res = {"device": device_name(device), "overrides": list(args.overrides), "world": str(store.root),
-           "simulate_s": time.perf_counter() - t0, "labels_config": dataclasses.asdict(labels),
+           "simulate_s": simulated.seconds, "labels_config": dataclasses.asdict(labels),
            "engine": dataclasses.asdict(recon.engine), "runs": {}}
     res["warm_up_s"] = warm_up(recon, device)
     print(f"{Path(res['world']).name}: simulated in {res['simulate_s']:.1f} s, kernels loaded in "
@@ -116,9 +115,9 @@ def main() -> int:
             "stage_sums_s": {k: sum(getattr(g, k) or 0.0 for g in groups)
                              for k in ("segment_s", "load_s", "optimise_s", "bev_s", "post_s")}}
         if args.eval:
-            t1 = time.perf_counter()
-            ev = label_eval(store_labels, store, args.overrides, wall_s=wall)
-            res["runs"][mode]["eval_s"] = time.perf_counter() - t1
+            with Stopwatch() as evaluated:
+                ev = label_eval(store_labels, store, args.overrides, wall_s=wall)
+            res["runs"][mode]["eval_s"] = evaluated.seconds
             res["runs"][mode]["ap"] = {s: {"full": a.full["mAP"], "observed": a.observed["mAP"]}
                                        for s, a in ev.ap.items()}
         res["runs"][mode]["views_per_s"] = res["runs"][mode]["steps"] / wall

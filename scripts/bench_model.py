@@ -122,7 +122,7 @@ class LiveTensorBytes(TorchDispatchMode):
 
 def _reset_peak(device: torch.device) -> None:
     if device.type == "cuda":
-        torch.cuda.synchronize(device)
+        sync(device)
         torch.cuda.reset_peak_memory_stats(device)
 
 

@@ -47,12 +47,11 @@ import argparse
 import dataclasses
 import json
 import statistics
-import time
 
 import numpy as np
 import torch
 
-from benchmarks.harness import device_name, sync, timed_windows, write_json
+from benchmarks.harness import Phases, Stopwatch, device_name, timed_windows, write_json
 from benchmarks.road import synthetic_road
 from engine.kernels.surfel_raster import render_surfels
 from engine.recon.config import ReconConfig, StepEngine
@@ -82,9 +81,9 @@ def synthetic_recon(args, device):
     """(build(overrides, static_cull) -> Reconstruction over one shared scene, scene info)."""
     scale = SMALL if args.small else FULL
     cfg = dataclasses.replace(ReconConfig(spacing=scale["spacing"]), **parse_overrides(args.set))
-    t0 = time.perf_counter()
-    road = synthetic_road(scale["length"], cfg.spacing, cfg.radius, scale["width"], scale["height"],
-                          scale["frame_step"], device, seed=0, cull=(cfg.cull_ahead, cfg.cull_behind, cfg.cull_width))
+    with Stopwatch() as scene:
+        road = synthetic_road(scale["length"], cfg.spacing, cfg.radius, scale["width"], scale["height"], scale["frame_step"],
+                              device, seed=0, cull=(cfg.cull_ahead, cfg.cull_behind, cfg.cull_width))
     trips = split_trips(road, args.trips) if args.trips > 1 else None
 
     def build(overrides: dict, static_cull=None):
@@ -93,7 +92,7 @@ def synthetic_recon(args, device):
                                    static_cull=static_cull, trips=trips)
 
     return build, {"scene": "synthetic-small" if args.small else "synthetic-reference", **scale,
-                   "build_s": time.perf_counter() - t0}
+                   "build_s": scene.seconds}
 
 
 def split_trips(road, n: int) -> TripLayout:
@@ -138,29 +137,21 @@ def world_recon(args, device):
 
 def breakdown(recon: Reconstruction, device, order: list[int]) -> dict:
     """Median ms of cull, forward (cull + render + losses), backward and Adam (eager engines)."""
-    c, t = recon.cfg, {"cull": [], "forward": [], "backward": [], "adam": []}
+    c, phase = recon.cfg, Phases(device, ("cull", "forward", "backward", "adam"))
     for i in order:
-        sync(device)
-        t0 = time.perf_counter()
-        if recon.cfg.engine.fused:
-            recon.step_inputs(i)
-        else:
-            cull_view(recon.model.xy, recon.views, i, c.cull_ahead, c.cull_behind, c.cull_width)
-        sync(device)
-        t1 = time.perf_counter()
-        total, _ = recon.view_losses(i)
-        sync(device)
-        t2 = time.perf_counter()
-        total.backward()
-        sync(device)
-        t3 = time.perf_counter()
-        recon.optimizer.step()
-        recon.optimizer.zero_grad(set_to_none=True)
-        sync(device)
-        t4 = time.perf_counter()
-        for k, v in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-            t[k].append(v)
-    return {k: 1e3 * statistics.median(v) for k, v in t.items()}
+        with phase("cull"):
+            if recon.cfg.engine.fused:
+                recon.step_inputs(i)
+            else:
+                cull_view(recon.model.xy, recon.views, i, c.cull_ahead, c.cull_behind, c.cull_width)
+        with phase("forward"):
+            total, _ = recon.view_losses(i)
+        with phase("backward"):
+            total.backward()
+        with phase("adam"):
+            recon.optimizer.step()
+            recon.optimizer.zero_grad(set_to_none=True)
+    return {k: 1e3 * v for k, v in phase.medians().items()}
 
 
 def render_only(recon: Reconstruction, i: int) -> None:
@@ -280,15 +271,13 @@ def bench_groups(device, k: int, steps: int, warmup: int) -> dict:
                 r.step(r.order(0)[r.step_index % r.views.num_views])
         for r in rs:
             r.total_steps = r.step_index + steps
-        sync(device)
-        t0 = time.perf_counter()
-        if together:
-            optimise_many(rs, progress=False)
-        else:
-            for r in rs:
-                optimise_many([r], progress=False)
-        sync(device)
-        return k * steps / (time.perf_counter() - t0)
+        with Stopwatch(device) as sw:
+            if together:
+                optimise_many(rs, progress=False)
+            else:
+                for r in rs:
+                    optimise_many([r], progress=False)
+        return k * steps / sw.seconds
 
     one = run(recons(), False)
     many = run(recons(), True)
@@ -352,15 +341,15 @@ def main() -> int:
     res["check"] = check_engines(build, engines, args.check_steps or (30 if cuda else 6), args.check_rtol)
     print("engines agree:", json.dumps(res["check"]))
     for name in engines:
-        t0 = time.perf_counter()
-        recon = build({"engine": ENGINES[name]})
-        built = {"construct_s": time.perf_counter() - t0, "fused": recon.fused}  # with pose_correction: registration
+        with Stopwatch(device) as sw:
+            recon = build({"engine": ENGINES[name]})
+        built = {"construct_s": sw.seconds, "fused": recon.fused}  # with pose_correction: registration
         res["engines"][name] = {**built, **measure(recon, device, steps, warmup, eager=name != "graph" or not cuda)}
         del recon  # one model at a time on the device
     if args.baseline is not None or args.baseline_exact_cull:
-        t0 = time.perf_counter()
-        base = build(parse_overrides(args.baseline or []), False if args.baseline_exact_cull else None)
-        built = {"construct_s": time.perf_counter() - t0, "fused": base.fused}
+        with Stopwatch(device) as sw:
+            base = build(parse_overrides(args.baseline or []), False if args.baseline_exact_cull else None)
+        built = {"construct_s": sw.seconds, "fused": base.fused}
         res["baseline_config"] = {"overrides": args.baseline or [], **built, **measure(base, device, steps, warmup, True)}
         del base
     k = args.groups if args.groups is not None else (8 if cuda else 0)

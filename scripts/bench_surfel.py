@@ -31,12 +31,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 
 import numpy as np
 import torch
 
-from benchmarks.harness import median_time
+from benchmarks.harness import device_name, median_time, sync
 from benchmarks.surfel_scenes import (
     FULL, SMALL, _cotangents, bev_scene, crop_rows, fwd_bwd, fwd_loss_bwd, perspective_scene,
 )  # fmt: skip
@@ -123,7 +122,7 @@ def graph_fwd_bwd(params, cams, cot, dev, warmup: int, reps: int) -> dict:
             for p in ps:
                 p.grad = None
             out = step()
-    torch.cuda.synchronize(dev)
+    sync(dev)
     ref = [getattr(out, n).detach().clone() for n in names] + [p.grad.clone() for p in ps]
     for p in ps:
         p.grad = None
@@ -138,7 +137,7 @@ def graph_fwd_bwd(params, cams, cot, dev, warmup: int, reps: int) -> dict:
             graph.replay()
 
     replay()
-    torch.cuda.synchronize(dev)
+    sync(dev)
     got = [getattr(out, n) for n in names] + [p.grad for p in ps]
     rel = max(float((a - b).double().norm() / b.double().norm().clamp_min(1e-30)) for a, b in zip(got, ref))
     overflow = any(int(c.num_keys().item()) > c.capacity for c in checks)
@@ -245,8 +244,7 @@ def main() -> int:
     if args.torch_threads or not cuda:
         torch.set_num_threads(args.torch_threads or 1)
 
-    name = torch.cuda.get_device_name(0) if cuda else f"cpu ({platform.processor() or platform.machine()})"
-    result = {"device": name,
+    result = {"device": device_name(args.device),
               "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "small": args.small}
     check = correctness_check(args.device) if cuda else {"skipped": "cpu (the tests cover it)"}
     result["correctness"] = check
