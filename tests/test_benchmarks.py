@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 import zipfile
 from pathlib import Path
 
@@ -15,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _script(name: str):
     spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up while the script runs
     spec.loader.exec_module(mod)
     return mod
 
@@ -133,7 +135,9 @@ def test_bench_labels_tiny_world(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "bench_labels").exists()  # the label runs' caches are removed
 
 
-def test_bench_segmenter_tiny_world(tmp_path, monkeypatch, capsys):
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    """world=tiny simulated once for the benchmarks that read a world."""
     from hydra import compose, initialize_config_dir
 
     from mapping.configs import register_configs, to_dataclass
@@ -143,7 +147,11 @@ def test_bench_segmenter_tiny_world(tmp_path, monkeypatch, capsys):
     register_configs()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         world = to_dataclass(compose("config", overrides=["world=tiny"]).world, WorldConfig)
-    store = simulate_world(world, tmp_path, device="cpu", progress=False)
+    return simulate_world(world, tmp_path_factory.mktemp("world"), device="cpu", progress=False)
+
+
+def test_bench_segmenter_tiny_world(tiny_world, tmp_path, monkeypatch, capsys):
+    store = tiny_world
     bench = _script("bench_segmenter")
     out = tmp_path / "seg.json"
     monkeypatch.setattr("sys.argv", ["bench_segmenter.py", "--world", str(store.root), "--presets", "synthetic_clean",
@@ -156,3 +164,110 @@ def test_bench_segmenter_tiny_world(tmp_path, monkeypatch, capsys):
     assert "synthetic_realistic" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no preset"):
         bench.load_preset("no_such_preset")
+
+
+def test_harness_phases_and_interleaving():
+    from benchmarks import harness
+
+    calls = []
+    times = harness.interleaved_times({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, "cpu", 1, 2)
+    assert calls == ["a", "b"] * 3 and [len(v) for v in times.values()] == [2, 2]
+    phases = harness.Phases("cpu", ("forward", "total"))
+    for record in (False, True, True):
+        phases.recording = record
+        with phases("total"), phases("forward"):
+            sum(range(1000))
+    assert [len(v) for v in phases.seconds.values()] == [2, 2]
+    assert phases.medians()["forward"] <= phases.medians()["total"]
+    with pytest.raises(ZeroDivisionError), phases("failed"):
+        1 / 0
+    assert "failed" not in phases.seconds  # a phase that raised is not a timing
+
+
+def test_bench_soft_raster_small(tmp_path, capsys):
+    out = tmp_path / "soft.json"
+    rows = _script("bench_soft_raster").main(["--device", "cpu", "--iters", "1", "--warmup", "0", "--out", str(out)])
+    assert [r["pass"] for r in rows] == ["forward", "fwd+bwd"] and json.loads(out.read_text())["rows"] == rows
+    assert all(r["warp_ms"] > 0 and r["torch_over_warp"] > 0 for r in rows)
+    assert "torch/warp" in capsys.readouterr().out
+
+
+def test_bench_geometry_small(tmp_path, capsys):
+    out = tmp_path / "geo.json"
+    _script("bench_geometry").main(["--repeats", "1", "--warmup", "0", "--eval-samples", "1", "--out", str(out)])
+    ms = json.loads(out.read_text())["ms_per_sample"]
+    assert set(ms) == {"split_reference", "split_by_mask_float32", "split_by_mask_float64", "resample_polylines_torch",
+                       "permutations_torch", "evaluate_chamfer_ap_full", "evaluate_chamfer_ap_observed"}
+    assert all(v > 0 for v in ms.values()) and "vs reference" in capsys.readouterr().out
+
+
+def test_bench_post_small(tmp_path, capsys):
+    out = tmp_path / "post.json"
+    _script("bench_post").main(["--warmup", "0", "--repeats", "1", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert set(res["runs"]) == {"default", "reference"} and "cores" in res["machine"]
+    for run in res["runs"].values():
+        assert run["total_ms"] > 0 and run["elements"] > 0 and set(run["steps_ms"]) == set(run["steps_cpu_ms"])
+    assert "total" in capsys.readouterr().out
+
+
+TRAIN_TINY = ["--preset", "tiny", "--device", "cpu", "--batch", "1", "--cameras", "1", "--height", "32", "--width", "64",
+              "--labels", "2", "--warmup", "0", "--iters", "1", "--threads", "1"]
+
+
+def test_bench_train_tiny(tmp_path, capsys):
+    bench = _script("bench_train")
+    out = tmp_path / "train.json"
+    bench.main([*TRAIN_TINY, "--modes", "plain", "mask_aware", "--out", str(out)])
+    res = json.loads(out.read_text())  # what gpu_session.sh's train_bench table reads
+    assert res["args"]["preset"] == "tiny" and "cores" in res["device"]
+    for mode in ("plain", "mask_aware"):
+        m = res["median_s"][mode]
+        assert list(m) == list(bench.PHASES) and m["total"] >= m["forward"] + m["backward_step"] > 0
+    assert "ratio 1.00x" in capsys.readouterr().out
+    res = bench.main([*TRAIN_TINY, "--modes", "plain", "--assign-only"])
+    assert set(res["median_s"]["plain"]) == {"assign_median", "assign_min"}
+
+
+def test_bench_model_tiny(tmp_path, capsys):
+    """gpu_session.sh's train and train_bench calls at toy size: inference (then a training pass: --train-memory),
+    autocast, stages, both splats and the op alone."""
+    out = tmp_path / "model.json"
+    _script("bench_model").main(["--preset", "tiny", "--device", "cpu", "--threads", "1", "--height", "32", "--width", "64",
+                                 "--cameras", "1", "--warmup", "0", "--iters", "1", "--amp", "--breakdown", "--splat",
+                                 "both", "--train-memory", "--op", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert res["preset"] == "tiny" and res["input"] == [1, 1, 32, 64] and set(res["splat_op"]) == {"twin", "kernel"}
+    for splat in ("splat_twin", "splat_kernel"):
+        r = res[splat]
+        assert r["fp32"]["fps"] > 0 and r["fp32"]["median_ms"] > 0 and r["bfloat16"]["median_ms"] > 0
+        assert set(r["stages_ms"]) == {"backbone+neck", "view_transform", "decoder"} and r["train_peak_mib"] > 0
+    assert "kernel vs twin" in capsys.readouterr().out
+
+
+def test_bench_train_loop_tiny_world(tiny_world, tmp_path, capsys):
+    """gpu_session.sh's train_bench loop call at toy size (its CPU checks, a loader and a device-path loop)."""
+    out = tmp_path / "loop.json"
+    configs = ["tiny:plain:1:loader:eager", "tiny:mask_aware:1:device:eager"]
+    _script("bench_train_loop").main(["--device", "cpu", "--world-dir", str(tiny_world.root), "--data-root", str(tmp_path),
+                                      "--check", "--check-problems", "3", "--warmup", "1", "--steps", "2", "--chunk", "1",
+                                      "--out", str(out), "--configs", *configs])
+    res = json.loads(out.read_text())  # what gpu_session.sh's train_bench table reads
+    assert "cores" in res["device"] and set(res["checks"]) == {"assignment_vs_cpsat", "device_data_vs_loader"}
+    assert all(c["ok"] for c in res["checks"].values())
+    assert list(res["loops"]) == configs
+    for loop in res["loops"].values():
+        assert loop["samples_per_s"] > 0 and loop["samples"] == 2 and "partial" not in loop
+    assert "| tiny:mask_aware:1:device:eager |" in capsys.readouterr().out
+
+
+def test_bench_assign_small(tmp_path, capsys):
+    out = tmp_path / "assign.json"
+    _script("bench_assign").main(["--problems", "2", "--repeats", "1", "--reference", "cpsat", "--step", "1", "2",
+                                  "--step-ms", "100", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert set(res["median_ms"]) == {"hungarian", "ours", "ours_cpsat", "cpsat_full", "exhaustive", "reference_cpsat"}
+    assert all(v > 0 for v in res["median_ms"].values()) and res["problems"] == 2
+    assert res["ours_equal_to_exhaustive"] == 2  # the exact search finds the optimum
+    assert res["step"]["problems"] == 2 and res["step"]["costs_batched_ms"] > 0 and res["step"]["solve_pooled_ms"] > 0
+    assert "share of a 100.0 ms step" in capsys.readouterr().out
