@@ -357,7 +357,6 @@ def test_failed_dependency_blocks_and_unreadable_run_is_named(tmp_path):
 
 
 PRESETS = sorted(p.stem for p in (CONF / "report").glob("*.yaml"))
-VARIANT_PRESETS = ("bench_gpu_realistic",)  # wait for their label_variant (issue #17): composed with a stand-in
 
 
 def test_preset_runs_compose(tmp_path):
@@ -371,8 +370,7 @@ def test_preset_runs_compose(tmp_path):
     seen = set()
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         for preset in PRESETS:
-            extra = ["report.label_variant=['segmenter.strength=0.7']"] if preset in VARIANT_PRESETS else []
-            report = to_dataclass(compose("config", [f"+report={preset}", "data_root=/data", *extra])["report"],
+            report = to_dataclass(compose("config", [f"+report={preset}", "data_root=/data"])["report"],
                                   ReportConfig)  # fmt: skip
             planned = plan(report, tmp_path)
             assert report.name == preset and {r.run for r in report.tab2} <= {r.base or i for i, r in planned.items()}

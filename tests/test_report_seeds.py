@@ -272,13 +272,13 @@ def test_bench_presets_plan_the_issue_20_report(tmp_path):
     pre = model("multitrip_s0")
     assert model("semisup_f0.05_s0") == pre and model("gt_steps_f1_s0") == pre and model("gt_s0") == pre
     with pytest.raises(ValueError, match="report.label_variant: preset 'bench_gpu_realistic' needs"):
-        plan(_preset("bench_gpu_realistic"), tmp_path)
-    real = plan(_preset("bench_gpu_realistic", "report.label_variant=['segmenter.strength=0.7']"), tmp_path, repo=tmp_path)
+        plan(_preset("bench_gpu_realistic", "report.label_variant=[]"), tmp_path)
+    real = plan(_preset("bench_gpu_realistic"), tmp_path, repo=tmp_path)
     assert "bdry_no_dice_s0" not in real and "semisup_f0.1_s0" not in real
     # GT runs never see labels: the same folder names (so the same committed summaries) as bench_gpu's
     assert real["gt_s1"].folder.name == planned["gt_s1"].folder.name and real["gt_s1"].summary == planned["gt_s1"].summary
     for i in ("labels_multi", "naive_multi_s0", "singletrip_s2"):
-        assert real[i].overrides[-1] == "segmenter.strength=0.7" and real[i].folder.name != planned[i].folder.name
+        assert real[i].overrides[-1] == "segmenter=synthetic_realistic" and real[i].folder.name != planned[i].folder.name
 
 
 def test_a_lower_tier_runs_before_the_label_runs_side_by_side(tmp_path):

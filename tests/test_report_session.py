@@ -17,11 +17,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _job(tmp: Path, machine: str, out: str, archives: str, budget: int) -> str:
-    """One `gpu_session.sh report` job of the smoke preset; returns its output."""
+def _job(tmp: Path, machine: str, out: str, archives: str, budget: int, extra: str = "") -> str:
+    """One `gpu_session.sh report` job of the smoke preset (`extra`: more report overrides); returns its output."""
     env = {**os.environ, "PRESET": "bench_smoke", "DEVICE": "cpu", "PMT_DATA_ROOT": str(tmp / machine),
            "OUT": str(tmp / out), "ARCHIVES": str(tmp / archives), "BUDGET_S": str(budget), "PACK_S": "60",
-           "REPORT_OVERRIDES": f"report.summaries_dir={tmp}/repo/runs report.out_dir={tmp}/repo/report"}  # fmt: skip
+           "REPORT_OVERRIDES": f"report.summaries_dir={tmp}/repo/runs report.out_dir={tmp}/repo/report {extra}"}  # fmt: skip
     (tmp / out).mkdir(parents=True, exist_ok=True)
     run = subprocess.run(["bash", "scripts/gpu_session.sh", "report"], cwd=ROOT, env=env, capture_output=True,
                          text=True, timeout=7200)  # fmt: skip
@@ -31,7 +31,9 @@ def _job(tmp: Path, machine: str, out: str, archives: str, budget: int) -> str:
 
 @pytest.mark.slow
 def test_bench_sequence_resumes_across_jobs_and_machines(tmp_path):
-    first = _job(tmp_path, "machine_a", "out1", "none", budget=900)  # GT, the labels, then the deadline cuts
+    # GT, the labels, then the deadline: singletrip's estimate never fits machine A's (whatever the CPU's
+    # speed), so it and the runs after it are left for machine B (the estimate is no part of a run's folder)
+    first = _job(tmp_path, "machine_a", "out1", "none", budget=900, extra="report.runs.singletrip.estimate_s=1e6")
     files = sorted(p.name for p in (tmp_path / "out1").iterdir())
     assert "results.tgz" in files and sum(f.startswith("labels-") for f in files) == 2, first[-2000:]
     assert len(files) <= 8

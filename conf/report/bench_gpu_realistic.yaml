@@ -10,10 +10,11 @@ defaults:
   - _self_
 
 name: bench_gpu_realistic
-# REALISTIC LABELS: issue #17's overrides go here when it merges, e.g. [segmenter=synthetic_realistic].
-# A switch that changes the world's GT (map-annotation conventions) goes into `common` instead (then the
-# GT rows are trained again, as they must be). Planning refuses this preset while the list is empty.
-label_variant: []
+# Issue #17's segmenter that errs like a real one, calibrated so that the default world's Tab. 1 lands in
+# the paper's regime (single-trip observed 27.4 / full 4.2 val: docs/perf/realism_results.md). The GT stays
+# bench_gpu's (map-annotation conventions, world.annotation.enabled=true, would change it: they would go
+# into `common`, and the GT rows would be trained again). Planning refuses this preset with an empty list.
+label_variant: [segmenter=synthetic_realistic]
 label_variant_required: true
 tab_boundary: []
 fig7: null
