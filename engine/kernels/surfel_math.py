@@ -235,11 +235,11 @@ def splat_funcs(F) -> SplatFuncs:
                      intr[1] * P[1, 2] / wr[2] + intr[3], cut)
 
     @wp.func
-    def eval_splat(P: mat33, aux: aux_t, intr: vec4, ortho: int, x: F, y: F, d2: F) -> tuple[F, F, F, int]:
-        """(alpha before the 1/255 cut (0 if surely below), G, depth, 1 if the ray-splat intersection is used).
-
-        aux = splat_aux(P, opacity, intr, ortho), d2 = ray_norm_sq(intr, ortho, x, y) (hoisted by the callers).
-        """
+    def ray_splat(P: mat33, intr: vec4, ortho: int, x: F, y: F, graze: F,
+                  d2: F) -> tuple[vec3, vec3, vec3, vec3, F, F, F]:
+        """The ray-splat terms eval_splat and eval_splat_bwd share: (homogeneous row wr, the pixel's two
+        planes a and b, c = a x b, q3 = |c.xy|^2, w2 = c.z^2, rho3: the intersection's squared radius,
+        RHO3_MAX where the ray grazes the splat (w2 <= graze * d2) or misses its support)."""
         wr = homog_row(P, ortho)
         a = intr[0] * P[0] + (intr[2] - x) * wr
         b = intr[1] * P[1] + (intr[3] - y) * wr
@@ -247,8 +247,17 @@ def splat_funcs(F) -> SplatFuncs:
         q3 = c[0] * c[0] + c[1] * c[1]
         w2 = c[2] * c[2]
         rho3 = F(RHO3_MAX)
-        if w2 > aux[1] * d2 and w2 * F(RHO3_MAX) > q3:
+        if w2 > graze * d2 and w2 * F(RHO3_MAX) > q3:
             rho3 = q3 / w2
+        return wr, a, b, c, q3, w2, rho3
+
+    @wp.func
+    def eval_splat(P: mat33, aux: aux_t, intr: vec4, ortho: int, x: F, y: F, d2: F) -> tuple[F, F, F, int]:
+        """(alpha before the 1/255 cut (0 if surely below), G, depth, 1 if the ray-splat intersection is used).
+
+        aux = splat_aux(P, opacity, intr, ortho), d2 = ray_norm_sq(intr, ortho, x, y) (hoisted by the callers).
+        """
+        wr, a, b, c, q3, w2, rho3 = ray_splat(P, intr, ortho, x, y, aux[1], d2)
         dx = x - aux[2]
         dy = y - aux[3]
         rho2 = F(LOWPASS) * (dx * dx + dy * dy)
@@ -269,15 +278,7 @@ def splat_funcs(F) -> SplatFuncs:
     def eval_splat_bwd(P: mat33, opacity: F, graze: F, intr: vec4, ortho: int, x: F, y: F, d2: F, g_alpha: F,
                        g_depth: F) -> tuple[mat33, F]:
         """Gradient of (alpha, depth) -> (P, opacity), given dL/dalpha and dL/ddepth (graze: no gradient)."""
-        wr = homog_row(P, ortho)
-        a = intr[0] * P[0] + (intr[2] - x) * wr
-        b = intr[1] * P[1] + (intr[3] - y) * wr
-        c = wp.cross(a, b)
-        q3 = c[0] * c[0] + c[1] * c[1]
-        w2 = c[2] * c[2]
-        rho3 = F(RHO3_MAX)
-        if w2 > graze * d2 and w2 * F(RHO3_MAX) > q3:
-            rho3 = q3 / w2
+        wr, a, b, c, q3, w2, rho3 = ray_splat(P, intr, ortho, x, y, graze, d2)
         mx = intr[0] * P[0, 2] / wr[2]
         my = intr[1] * P[1, 2] / wr[2]
         dx = x - (mx + intr[2])
