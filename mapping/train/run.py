@@ -24,7 +24,6 @@ from pathlib import Path
 import torch
 
 from mapping.data.io import DataError
-from mapping.data.records import VectorMap
 from mapping.data.source import DataStore
 from mapping.data.store import WorldStore
 from mapping.geometry import BevMask
